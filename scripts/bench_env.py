@@ -1,9 +1,14 @@
 """Benchmark UR5eVisualServo-v1 on the CPU backend: steps/s with the 256x256 wrist camera
 rendered every step (random actions), reset time, and where a step's time goes.
 
+    python scripts/bench_env.py [--variant default realistic]
+
+Every variant named is measured in the same run, one after the other (compare variants only
+within a run). Last printed line: one JSON object, ``{"variants": {NAME: {...}}}``.
+
 The raw-render baseline (SAPIEN update_render + take_picture + read back, the floor for any
 env that renders every step) is measured in the same run, so ``step_vs_raw_render`` is a ratio
-that survives a noisy machine. Last printed line: one JSON object.
+that survives a noisy machine.
 """
 
 import argparse
@@ -15,6 +20,7 @@ import numpy as np
 import torch
 
 import tasks
+from tasks.visual_servo import VARIANTS
 
 
 def timed(fn, repeats: int) -> float:
@@ -27,20 +33,14 @@ def timed(fn, repeats: int) -> float:
     return float(np.median(samples))
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=400, help="env steps to time")
-    parser.add_argument("--resets", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-
-    env = gym.make(tasks.ENV_ID)
+def bench_variant(variant: str, args) -> dict:
+    """Steps/s, reset time and a step's breakdown for one variant (see the module docstring)."""
+    env = gym.make(tasks.ENV_ID, variant=variant)
     base = env.unwrapped
     rng = np.random.default_rng(args.seed)
     env.reset(seed=args.seed)
     env.action_space.seed(args.seed)
+    zero = np.zeros(env.action_space.shape, np.float32)
 
     def random_step():
         _, _, terminated, truncated, _ = env.step(env.action_space.sample())
@@ -60,10 +60,10 @@ def main():
 
     seeds = iter(rng.integers(1 << 30, size=args.resets).tolist())
     reset_s = timed(lambda: env.reset(seed=next(seeds)), args.resets)
-    step_s = timed(lambda: env.step(np.zeros(2, np.float32)), 100)
+    step_s = timed(lambda: env.step(zero), 100)
 
     # Breakdown of one step: controller (IK), physics substeps, rendering, everything else.
-    action = torch.zeros(1, 2)
+    action = torch.zeros(1, env.action_space.shape[0])
     controller_s = timed(lambda: base.agent.set_action(action), 100)
     physics_s = timed(lambda: [base.scene.step() for _ in range(base._sim_steps_per_control)], 100)
     render_s = timed(lambda: base._get_obs_sensor_data(), 100)
@@ -76,8 +76,7 @@ def main():
 
     raw_render_s = timed(raw_render, 100)
     env.close()
-
-    result = dict(
+    return dict(
         env_steps_per_s=round(args.steps / loop_s, 1),
         episodes_reset_during_loop=resets_during,
         reset_s=round(reset_s, 4),
@@ -91,9 +90,24 @@ def main():
         raw_render_ms=round(1e3 * raw_render_s, 2),
         step_vs_raw_render=round(step_s / raw_render_s, 2),
         sim_steps_per_control=base._sim_steps_per_control,
-        threads=args.threads,
     )
-    print(json.dumps(result))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variant", nargs="+", choices=VARIANTS, default=["default"],
+                        help="task variant(s) to measure, in this order, in one run")
+    parser.add_argument("--steps", type=int, default=400, help="env steps to time")
+    parser.add_argument("--resets", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    results = {}
+    for variant in args.variant:
+        results[variant] = bench_variant(variant, args)
+        print(variant, json.dumps(results[variant]), flush=True)
+    print(json.dumps(dict(variants=results, steps=args.steps, threads=args.threads)))
 
 
 if __name__ == "__main__":

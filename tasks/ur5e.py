@@ -22,9 +22,38 @@ CAMERA_MOUNT_LINK = "camera_link"
 # Camera 0.30 m above the table at (0.45, 0, 0.30) in the base frame, looking straight down;
 # image x = base -y, image y = base -x (the robot's base is at the top of the image).
 HOME_QPOS = np.array([2.84086, -1.63451, 2.06042, -1.99671, -1.57080, -0.30073])
+HOME_CAMERA_HEIGHT = 0.30
+"""Height (m) of the camera_optical frame above the table (z = 0) at HOME_QPOS."""
+UR5E_A2, UR5E_A3 = -0.425, -0.3922
+"""Upper-arm and forearm lengths (m; DH a2, a3, as in the URDF)."""
 WRIST_CAMERA_UID = "wrist"
 WRIST_CAMERA_SIZE = 256
 WRIST_CAMERA_FOV = np.deg2rad(60.0)
+
+
+def camera_height_qpos(height: float) -> np.ndarray:
+    """Joint positions (rad) that put the camera at the home camera's xy and orientation but
+    ``height`` m above the table (``camera_height_qpos(HOME_CAMERA_HEIGHT)`` is HOME_QPOS).
+
+    Shoulder, elbow and wrist-1 axes are parallel and horizontal, so the wrist-1 origin moves in the
+    arm's vertical plane: (r, z) = (a2 cos q2 + a3 cos(q2+q3), a2 sin q2 + a3 sin(q2+q3)) about the
+    shoulder. Keeping q2+q3+q4 fixed keeps everything after wrist 1 rigidly translated, so the
+    camera rises by exactly dz when that point does; r is kept, and the elbow keeps its side."""
+    q = HOME_QPOS.astype(np.float64).copy()
+    a2, a3 = UR5E_A2, UR5E_A3
+    r = a2 * np.cos(q[1]) + a3 * np.cos(q[1] + q[2])
+    z = a2 * np.sin(q[1]) + a3 * np.sin(q[1] + q[2]) + (height - HOME_CAMERA_HEIGHT)
+    c3 = (r * r + z * z - a2 * a2 - a3 * a3) / (2 * a2 * a3)
+    if abs(c3) > 1:
+        raise ValueError(f"camera height {height} m is out of the arm's reach")
+    s3 = np.sign(np.sin(q[2])) * np.sqrt(1 - c3 * c3)
+    q3 = np.arctan2(s3, c3)
+    q2 = np.arctan2(z, r) - np.arctan2(a3 * s3, a2 + a3 * c3)
+    wrap = lambda angle, near: near + (angle - near + np.pi) % (2 * np.pi) - np.pi
+    q2, q3 = wrap(q2, q[1]), wrap(q3, q[2])
+    q[3] = q[1] + q[2] + q[3] - q2 - q3
+    q[1], q[2] = q2, q3
+    return q
 
 
 @register_agent()

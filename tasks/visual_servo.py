@@ -32,6 +32,26 @@ episode's return exactly FAIL_RETURN (-200). Horizon 200 steps (10 Hz control).
 
 **Success.** The true error has stayed below E_THRESH for the last SUCCESS_HOLD_STEPS (10) steps;
 the episode then terminates (so "the last 10 steps of the episode" are the held ones).
+
+**Variant ``realistic``** (``variant="realistic"``; everything above holds unless stated here).
+- Table top textured with a photograph (scikit-image's brick, gravel, grass, coffee wood) or a
+  procedural pattern (noise, stripes), tinted, repeated every 0.15-0.4 m at a random offset.
+- Objects are box, sphere, cylinder, capsule or ``card`` (a flat 2.2-3.6 cm card lying on the
+  table), each textured with a crop of a real photograph or a noise/stripes/checkers pattern
+  (``tasks/textures.py``) under a mild random tint; each distractor takes, with probability
+  SAME_FAMILY_PROB, another texture of the target's family (same photograph or pattern kind).
+- ``num_clutter`` flat strips (clutter) appear in the servo phase only (the template shows the
+  target unoccluded): with probability OCCLUDER_PROB the first one lies across the target,
+  covering OCCLUDER_COVER_RANGE of its footprint's diameter (``extra/occluder_cover``); the others
+  lie on free table space.
+- The servo phase starts with the camera straight above its home point at a height drawn from
+  START_HEIGHT_RANGE (0.22-0.42 m), so the target appears 0.7-1.4x the template's size; the goal
+  (and the template) stay at HOME_CAMERA_HEIGHT (0.30 m). Action: (v_x, v_y, v_z)
+  (``pd_tool_vel_z``). Objects spawn within +-REALISTIC_SPAWN_HALF_RANGE so the target starts in
+  view at the lowest start.
+- Reward and success also require the camera height within HEIGHT_TOL (1 cm) of the goal height:
+  ``within_threshold`` = ||e|| < E_THRESH and |camera z - goal z| < HEIGHT_TOL, and success = that
+  held for SUCCESS_HOLD_STEPS steps. ``info["height_error"]`` is camera z - goal z (m, every variant).
 """
 
 from typing import Any
@@ -49,11 +69,16 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Actor, Pose
 from mani_skill.utils.structs.types import SimConfig
 
+from tasks import realistic_scene as rs
+from tasks.textures import render_textures, texture_bank
 from tasks.ur5e import (CAMERA_OPTICAL_LINK, HOME_QPOS, WRIST_CAMERA_FOV, WRIST_CAMERA_SIZE, WRIST_CAMERA_UID,
-                        UR5eWristCam)
+                        UR5eWristCam, camera_height_qpos)
 
 OBJECT_KINDS = ("box", "sphere", "cylinder", "capsule")
 TEMPLATE_SIZE = 32
+VARIANTS = ("default", "realistic")
+CONTROL_MODES = {"default": "pd_tool_vel", "realistic": "pd_tool_vel_z"}
+"""The action space of each variant: (v_x, v_y), or (v_x, v_y, v_z) where the start height varies."""
 
 
 def camera_intrinsics(size: int = WRIST_CAMERA_SIZE, fov: float = WRIST_CAMERA_FOV) -> np.ndarray:
@@ -112,16 +137,44 @@ class UR5eVisualServoEnv(BaseEnv):
     DIFFUSE_RANGE = (0.3, 1.0)
     AMBIENT = 0.35
     DIRECTIONAL = 0.9
+    # ---- variant "realistic"
+    START_HEIGHT_RANGE = (0.22, 0.42)
+    """Camera height (m above the table) at the start of the servo phase."""
+    HEIGHT_TOL = 0.01
+    """|camera z - goal z| (m) below which the height counts as reached (realistic variant)."""
+    REALISTIC_SPAWN_HALF_RANGE = 0.10
+    SAME_FAMILY_PROB = 0.5
+    NUM_CLUTTER = 3
+    OCCLUDER_PROB = 0.5
+    OCCLUDER_COVER_RANGE = (0.15, 0.4)
+    """Fraction of the target footprint's diameter that an occluding strip covers."""
+    TABLE_TILE_RANGE = (0.15, 0.4)
+    """Period (m) of the table texture."""
 
-    def __init__(self, *args, robot_uids="ur5e_wrist_cam", num_distractors: int = 4, same_colour_prob: float = 0.0,
-                 reconfiguration_freq=None, num_envs: int = 1, obs_mode: str = "rgb",
-                 control_mode: str = "pd_tool_vel", **kwargs):
+    def __init__(self, *args, robot_uids="ur5e_wrist_cam", variant: str = "default", num_distractors: int = 4,
+                 same_colour_prob: float = 0.0, num_clutter: int | None = None, reconfiguration_freq=None,
+                 num_envs: int = 1, obs_mode: str = "rgb", control_mode: str | None = None, **kwargs):
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
+        if control_mode is None:
+            control_mode = CONTROL_MODES[variant]
+        if variant == "realistic" and control_mode != "pd_tool_vel_z":
+            raise ValueError(f"variant 'realistic' draws the start height, so it needs the 3-axis action "
+                             f"control_mode='pd_tool_vel_z' (got {control_mode!r})")
         if num_distractors < 0:
             raise ValueError(f"num_distractors must be >= 0, got {num_distractors}")
         if not 0.0 <= same_colour_prob <= 1.0:
             raise ValueError(f"same_colour_prob must be in [0, 1], got {same_colour_prob}")
+        if num_clutter is None:
+            num_clutter = self.NUM_CLUTTER if variant == "realistic" else 0
+        if num_clutter < 0 or (variant == "default" and num_clutter > 0):
+            raise ValueError(f"num_clutter must be >= 0 and is only available with variant='realistic' "
+                             f"(got {num_clutter} with variant={variant!r})")
+        self.variant = variant
         self.num_distractors = num_distractors
         self.same_colour_prob = same_colour_prob
+        self.num_clutter = num_clutter
+        self._spawn_half_range = self.SPAWN_HALF_RANGE if variant == "default" else self.REALISTIC_SPAWN_HALF_RANGE
         if reconfiguration_freq is None:
             reconfiguration_freq = 1 if num_envs == 1 else 0
         self._intrinsics_np = camera_intrinsics()
@@ -148,6 +201,29 @@ class UR5eVisualServoEnv(BaseEnv):
         super()._load_agent(options, sapien.Pose())
 
     def _load_scene(self, options: dict):
+        # ManiSkill re-seeds the episode RNG after reconfiguration, so _initialize_episode would replay
+        # the same numbers: draw the objects from a separate stream of the same episode seed.
+        rng = BatchedRNG.from_rngs([np.random.RandomState([int(seed), 1]) for seed in self._episode_seed])
+        if self.variant == "default":
+            self._load_default_scene(rng)
+        else:
+            self._load_realistic_scene(rng)
+        self._allocate_buffers()
+
+    def _allocate_buffers(self):
+        """Per-env state that _initialize_episode fills for the envs it resets (a reconfiguration
+        always resets every env, so allocating here loses nothing)."""
+        n, device = self.num_envs, self.device
+        self.goal_image = torch.zeros(n, WRIST_CAMERA_SIZE, WRIST_CAMERA_SIZE, 3, dtype=torch.uint8, device=device)
+        self.goal_camera_pose = torch.zeros(n, 7, device=device)
+        self.light_params = torch.zeros(n, 4, device=device)
+        self.start_height = torch.zeros(n, device=device)
+        self.occluder_cover = torch.zeros(n, device=device)
+        self._episode_return = torch.zeros(n, device=device)
+        self._out_of_view_count = torch.zeros(n, dtype=torch.int32, device=device)
+        self._in_thresh_streak = torch.zeros(n, dtype=torch.int32, device=device)
+
+    def _load_default_scene(self, rng: BatchedRNG):
         table = self.scene.create_actor_builder()
         table.add_box_visual(half_size=[0.6, 0.6, 0.02], material=sapien.render.RenderMaterial(
             base_color=[*self.TABLE_COLOUR, 1.0], roughness=0.9))
@@ -155,9 +231,6 @@ class UR5eVisualServoEnv(BaseEnv):
         self.table = table.build_static(name="table")
 
         n_obj = 1 + self.num_distractors
-        # ManiSkill re-seeds the episode RNG after reconfiguration, so _initialize_episode would replay
-        # the same numbers: draw the objects from a separate stream of the same episode seed.
-        rng = BatchedRNG.from_rngs([np.random.RandomState([int(seed), 1]) for seed in self._episode_seed])
         kinds = rng.randint(0, len(OBJECT_KINDS), size=n_obj)  # (num_envs, n_obj)
         sizes = rng.uniform(0.0, 1.0, size=(n_obj, 3))  # fractions, mapped to metres per kind below
         colours = np.stack([random_colours(r, n_obj) for r in rng.rngs])
@@ -176,9 +249,76 @@ class UR5eVisualServoEnv(BaseEnv):
                 per_env.append(builder.build_kinematic(name=f"object_{j}_env_{i}"))
             self.objects.append(Actor.merge(per_env, name="target" if j == 0 else f"distractor_{j - 1}"))
         self.target = self.objects[0]
+        self.clutter: list[Actor] = []
         self.object_kinds = common.to_tensor(kinds, device=self.device).long()
         self.object_colours = common.to_tensor(colours, device=self.device).float()
         self._object_rest_z = common.to_tensor(rest_z, device=self.device).float()
+
+    def _load_realistic_scene(self, rng: BatchedRNG):
+        """Textured table, textured objects (target first) and clutter strips (see the module docstring)."""
+        object_textures, table_textures = render_textures()
+        bank = texture_bank()
+        n_obj, n_tex = 1 + self.num_distractors, len(object_textures)
+        for i, r in enumerate(rng.rngs):
+            material = rs.textured_material(table_textures[r.randint(len(table_textures))], 1 - r.uniform(0, 0.45, 3))
+            shape = rs.table_top_mesh(0.6, r.uniform(*self.TABLE_TILE_RANGE), r.uniform(0, 1, 2), material)
+            builder = self.scene.create_actor_builder()
+            builder.set_scene_idxs([i])
+            builder.initial_pose = sapien.Pose(p=[0.45, 0.0, 0.0])
+            rs.attach_shape(builder.build_static(name=f"table_env_{i}"), shape)
+
+        kinds = rng.randint(0, len(rs.REALISTIC_KINDS), size=n_obj)
+        sizes = rng.uniform(0.0, 1.0, size=(n_obj, 3))
+        textures = rng.randint(0, n_tex, size=n_obj)
+        same_family = rng.uniform(0, 1, size=n_obj) < self.SAME_FAMILY_PROB
+        tints = 1 - rng.uniform(0, 0.3, size=(n_obj, 3))
+        for i, r in enumerate(rng.rngs):  # distractors of the target's texture family
+            members = np.setdiff1d(bank.family_members(bank.object_families[textures[i, 0]]), textures[i, :1])
+            for j in np.flatnonzero(same_family[i, 1:]) + 1:
+                textures[i, j] = members[r.randint(len(members))]
+        rest_z = np.zeros((self.num_envs, n_obj))
+        footprint = np.zeros((self.num_envs, n_obj))
+        self.objects = []
+        for j in range(n_obj):
+            per_env = []
+            for i in range(self.num_envs):
+                kind = rs.REALISTIC_KINDS[kinds[i, j]]
+                dims = rs.object_dimensions(kind, sizes[i, j])
+                rest_z[i, j], footprint[i, j] = rs.rest_height(kind, dims), rs.footprint_radius(kind, dims)
+                per_env.append(self._build_textured(kind, dims, object_textures[textures[i, j]], tints[i, j], i,
+                                                    f"object_{j}_env_{i}", z=0.5 + 0.1 * j))
+            self.objects.append(Actor.merge(per_env, name="target" if j == 0 else f"distractor_{j - 1}"))
+        self.target = self.objects[0]
+
+        clutter_sizes = rng.uniform(0.0, 1.0, size=(self.num_clutter, 2))
+        clutter_textures = rng.randint(0, n_tex, size=self.num_clutter)
+        clutter_tints = 1 - rng.uniform(0, 0.3, size=(self.num_clutter, 3))
+        clutter_half = np.stack([0.018 + 0.012 * clutter_sizes[..., 0], 0.006 + 0.006 * clutter_sizes[..., 1]], -1)
+        self.clutter = []
+        for k in range(self.num_clutter):
+            per_env = [self._build_textured("card", dict(half_size=[*clutter_half[i, k], rs.CARD_HALF_THICKNESS]),
+                                            object_textures[clutter_textures[i, k]], clutter_tints[i, k], i,
+                                            f"clutter_{k}_env_{i}", z=-1.0 - 0.1 * k)
+                       for i in range(self.num_envs)]
+            self.clutter.append(Actor.merge(per_env, name=f"clutter_{k}"))
+        self.object_kinds = common.to_tensor(kinds, device=self.device).long()
+        self.object_colours = common.to_tensor(tints, device=self.device).float()
+        self.object_textures = common.to_tensor(textures, device=self.device).long()
+        self._object_rest_z = common.to_tensor(rest_z, device=self.device).float()
+        self._object_footprint = footprint
+        self._clutter_half = clutter_half
+
+    def _build_textured(self, kind: str, dims: dict, texture, tint, env: int, name: str, z: float) -> Actor:
+        """One kinematic textured object of ``kind`` in sub-scene ``env`` (parked at height z)."""
+        builder = self.scene.create_actor_builder()
+        material = rs.textured_material(texture, tint)
+        mesh = rs.add_object_visual(builder, kind, dims, material)
+        builder.set_scene_idxs([env])
+        builder.initial_pose = sapien.Pose(p=[0.45, 0.0, z])
+        actor = builder.build_kinematic(name=name)
+        if mesh is not None:
+            rs.attach_shape(actor, mesh)
+        return actor
 
     @staticmethod
     def _add_primitive(builder, kind: str, u: np.ndarray, colour: np.ndarray) -> float:
@@ -227,11 +367,7 @@ class UR5eVisualServoEnv(BaseEnv):
         b = len(env_idx)
         rng = self._batched_episode_rng[env_idx]
         n_obj = len(self.objects)
-        self.agent.robot.set_qpos(common.to_tensor(np.tile(HOME_QPOS, (b, 1)), device=self.device).float())
-        self.agent.robot.set_qvel(torch.zeros(b, 6, device=self.device))
-        self.agent.controller.reset()
-        if self.gpu_sim_enabled:
-            self._gpu_sync()
+        self._set_robot(np.tile(HOME_QPOS, (b, 1)))
         home_xy = self._home_ground_xy()
 
         xy = np.stack([self._sample_layout(r, n_obj) for r in rng.rngs]) + home_xy  # (b, n_obj, 2)
@@ -243,19 +379,11 @@ class UR5eVisualServoEnv(BaseEnv):
         # Template phase: the layout translated so that the target is under the optical centre.
         shift = torch.as_tensor(home_xy, device=self.device).float() - xy_t[:, :1]
         self._place_objects(env_idx, xy_t + shift, quat)
+        self._hide_clutter(env_idx)
         nominal = self.NOMINAL_LIGHT
         self._set_lighting(env_idx, np.tile([nominal["azimuth"], nominal["elevation"], nominal["brightness"],
                                              nominal["diffuse"]], (b, 1)))
-        goal_rgb = self._render_wrist_rgb()[env_idx]
-        if not hasattr(self, "goal_image") or self.goal_image.shape[0] != self.num_envs:
-            self.goal_image = torch.zeros(self.num_envs, WRIST_CAMERA_SIZE, WRIST_CAMERA_SIZE, 3, dtype=torch.uint8,
-                                          device=self.device)
-            self.goal_camera_pose = torch.zeros(self.num_envs, 7, device=self.device)
-            self.light_params = torch.zeros(self.num_envs, 4, device=self.device)
-            self._episode_return = torch.zeros(self.num_envs, device=self.device)
-            self._out_of_view_count = torch.zeros(self.num_envs, dtype=torch.int32, device=self.device)
-            self._in_thresh_streak = torch.zeros(self.num_envs, dtype=torch.int32, device=self.device)
-        self.goal_image[env_idx] = goal_rgb
+        self.goal_image[env_idx] = self._render_wrist_rgb()[env_idx]
         home_pose = self._camera_pose()
         goal_pose = home_pose.raw_pose[env_idx].clone()
         goal_pose[:, :2] -= shift[:, 0]
@@ -267,6 +395,11 @@ class UR5eVisualServoEnv(BaseEnv):
                            rng.uniform(*self.BRIGHTNESS_RANGE), rng.uniform(*self.DIFFUSE_RANGE)], -1)
         self._set_lighting(env_idx, params)
         self.light_params[env_idx] = common.to_tensor(params, device=self.device).float()
+        if self.variant == "realistic":
+            heights = rng.uniform(*self.START_HEIGHT_RANGE)
+            self._set_robot(np.stack([camera_height_qpos(h) for h in heights]))
+            self.start_height[env_idx] = common.to_tensor(heights, device=self.device).float()
+            self._place_clutter(env_idx, rng, xy, yaw)
         self._episode_return[env_idx] = 0
         self._out_of_view_count[env_idx] = 0
         self._in_thresh_streak[env_idx] = 0
@@ -278,7 +411,7 @@ class UR5eVisualServoEnv(BaseEnv):
         """(n_obj, 2) xy offsets (m) from the home ground point, pairwise >= MIN_SEPARATION apart."""
         placed = []
         while len(placed) < n_obj:
-            candidate = rng.uniform(-self.SPAWN_HALF_RANGE, self.SPAWN_HALF_RANGE, 2)
+            candidate = rng.uniform(-self._spawn_half_range, self._spawn_half_range, 2)
             if all(np.linalg.norm(candidate - p) >= self.MIN_SEPARATION for p in placed):
                 placed.append(candidate)
         return np.stack(placed)
@@ -289,6 +422,66 @@ class UR5eVisualServoEnv(BaseEnv):
             obj.set_pose(Pose.create_from_pq(p, quat[:, j]))
         if self.gpu_sim_enabled:
             self._gpu_sync()
+
+    def _set_robot(self, qpos: np.ndarray):
+        """Put the reset envs' arms at ``qpos`` (len(env_idx), 6) at rest; the controller's virtual
+        target restarts from there."""
+        self.agent.robot.set_qpos(common.to_tensor(qpos, device=self.device).float())
+        self.agent.robot.set_qvel(torch.zeros(len(qpos), 6, device=self.device))
+        self.agent.controller.reset()
+        if self.gpu_sim_enabled:
+            self._gpu_sync()
+
+    def _hide_clutter(self, env_idx: torch.Tensor):
+        """Park the clutter under the table (out of sight), as in the template phase."""
+        for k, item in enumerate(self.clutter):
+            p = torch.tensor([[0.45, 0.0, -1.0 - 0.1 * k]], device=self.device).expand(len(env_idx), 3)
+            item.set_pose(Pose.create_from_pq(p))
+        if self.gpu_sim_enabled:
+            self._gpu_sync()
+
+    def _place_clutter(self, env_idx: torch.Tensor, rng: BatchedRNG, xy: np.ndarray, yaw: np.ndarray):
+        """Servo-phase clutter: with probability OCCLUDER_PROB strip 0 lies across the target (just above
+        its top), covering a fraction in OCCLUDER_COVER_RANGE of its footprint's diameter; the others
+        (and strip 0 otherwise) lie flat on free table space, each slightly higher than the previous so
+        overlapping strips never z-fight. ``xy`` (b, n_obj, 2) are the objects' places (m)."""
+        b, n = len(env_idx), self.num_clutter
+        pose = np.zeros((b, n, 7))
+        pose[..., 3] = 1.0
+        cover = np.zeros(b)
+        for row, (i, r) in enumerate(zip(env_idx.tolist(), rng.rngs)):
+            footprint, top = self._object_footprint[i], 2 * self._object_rest_z[i].cpu().numpy()
+            for k in range(n):
+                half = self._clutter_half[i, k]
+                angle = r.uniform(0, 2 * np.pi)
+                if k == 0 and r.uniform() < self.OCCLUDER_PROB:
+                    cover[row] = r.uniform(*self.OCCLUDER_COVER_RANGE)
+                    offset = half[1] + footprint[0] * (1 - 2 * cover[row])
+                    centre = xy[row, 0] + offset * np.array([np.cos(angle), np.sin(angle)])
+                    z = top[0] + rs.CARD_HALF_THICKNESS + 2e-4
+                    heading = angle + np.pi / 2  # the strip's long side across the offset direction
+                else:
+                    centre, z, heading = self._free_table_spot(r, xy[row], footprint, np.hypot(*half))
+                    z += (1 + 2.5 * k) * rs.CARD_HALF_THICKNESS
+                pose[row, k, :3] = [*centre, z]
+                pose[row, k, 3:] = [np.cos(heading / 2), 0, 0, np.sin(heading / 2)]
+        pose_t = common.to_tensor(pose, device=self.device).float()
+        for k, item in enumerate(self.clutter):
+            item.set_pose(Pose.create_from_pq(pose_t[:, k, :3], pose_t[:, k, 3:]))
+        self.occluder_cover[env_idx] = common.to_tensor(cover, device=self.device).float()
+        if self.gpu_sim_enabled:
+            self._gpu_sync()
+
+    def _free_table_spot(self, rng: np.random.RandomState, xy: np.ndarray, footprint: np.ndarray,
+                         radius: float, tries: int = 50):
+        """(centre xy, z = 0, heading) of a strip of bounding radius ``radius`` on the table, clear of
+        every object footprint; after ``tries`` misses the strip is parked under the table."""
+        home = self._home_ground_xy()
+        for _ in range(tries):
+            centre = home + rng.uniform(-self._spawn_half_range, self._spawn_half_range, 2)
+            if np.all(np.linalg.norm(xy - centre, axis=-1) >= footprint + radius + 0.005):
+                return centre, 0.0, rng.uniform(-np.pi, np.pi)
+        return home, -1.0, 0.0
 
     def _gpu_sync(self):
         self.scene._gpu_apply_all()
@@ -322,11 +515,20 @@ class UR5eVisualServoEnv(BaseEnv):
         in_view = (depth > 0) & (uv >= 0).all(-1) & (uv < WRIST_CAMERA_SIZE).all(-1)
         self._target_in_view = in_view
         self._out_of_view_count = torch.where(in_view, 0, self._out_of_view_count + 1)
-        within = torch.linalg.norm(self._true_error, dim=-1) < self.E_THRESH
+        self._height_error = camera.p[:, 2] - self.goal_camera_pose[:, 2]
+        within = self._within_threshold()
         self._in_thresh_streak = torch.where(within & in_view, self._in_thresh_streak + 1, 0)
         low = torch.tensor(self.WORKSPACE_LOW, device=self.device)
         high = torch.tensor(self.WORKSPACE_HIGH, device=self.device)
         self._inside_workspace = ((camera.p >= low) & (camera.p <= high)).all(-1)
+
+    def _within_threshold(self) -> torch.Tensor:
+        """The per-step goal condition: ||e|| < E_THRESH, and in the realistic variant also
+        |camera z - goal z| < HEIGHT_TOL."""
+        within = torch.linalg.norm(self._true_error, dim=-1) < self.E_THRESH
+        if self.variant == "realistic":
+            within &= self._height_error.abs() < self.HEIGHT_TOL
+        return within
 
     def _after_control_step(self):
         if self.gpu_sim_enabled:
@@ -344,7 +546,8 @@ class UR5eVisualServoEnv(BaseEnv):
             outside_workspace=outside,
             true_error_norm=error_norm,
             px_error=error_norm * (WRIST_CAMERA_SIZE / 2),
-            within_threshold=error_norm < self.E_THRESH,
+            height_error=self._height_error,
+            within_threshold=self._within_threshold(),
         )
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict) -> torch.Tensor:
@@ -378,7 +581,7 @@ class UR5eVisualServoEnv(BaseEnv):
     # ------------------------------------------------------------------ observations
     def _get_obs_extra(self, info: dict) -> dict:
         # Buffers updated in place at reset are cloned, so a returned observation never changes later.
-        return dict(
+        extra = dict(
             template=self.template.clone(),
             goal_image=self.goal_image.clone(),
             true_error=self._true_error,
@@ -391,6 +594,10 @@ class UR5eVisualServoEnv(BaseEnv):
             object_kinds=self.object_kinds.clone(),
             object_colours=self.object_colours.clone(),
         )
+        if self.variant == "realistic":
+            extra.update(height_error=self._height_error.clone(), start_height=self.start_height.clone(),
+                         occluder_cover=self.occluder_cover.clone(), object_textures=self.object_textures.clone())
+        return extra
 
     def get_sensor_params(self) -> dict:
         """ManiSkill's camera parameters, copied (ManiSkill returns its cached intrinsics tensor itself)."""
