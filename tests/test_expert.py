@@ -91,3 +91,23 @@ def test_inject_noise_clips_and_leaves_clean_action_alone():
     assert noisy.dtype == np.float32 and np.all(np.abs(noisy) <= 1.0)
     assert np.std(noisy[..., 1]) == pytest.approx(0.3, rel=0.1)
     np.testing.assert_array_equal(clean, np.array([[0.9, -0.2]], dtype=np.float32))
+
+
+def test_expert_reaches_the_goal_pose_on_realistic_scenes():
+    """Three axes: the expert also servoes the drawn start height back to the goal height."""
+    env = gym.make(tasks.ENV_ID, variant="realistic")
+    try:
+        expert = MinkExpert.from_env(env)
+        assert expert.num_axes == 3
+        for seed in (1, 2):
+            obs, _ = env.reset(seed=seed)
+            start = abs(float(obs["extra"]["height_error"][0]))
+            for _ in range(env.unwrapped.HORIZON):
+                obs, _, terminated, truncated, info = env.step(expert(obs))
+                if terminated[0] or truncated[0]:
+                    break
+            assert bool(info["success"][0]), f"seed {seed}: no success"
+            assert float(info["px_error"][0]) < 1.0
+            assert abs(float(info["height_error"][0])) < min(0.002, start)
+    finally:
+        env.close()
