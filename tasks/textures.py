@@ -132,7 +132,7 @@ def texture_bank() -> TextureBank:
     table_images, table_families = [], []
     for name in TABLE_PHOTO_SOURCES:
         for _ in range(TABLE_TEXTURES_PER_SOURCE):
-            table_images.append(random_crop(photos[name], rng, TABLE_TEXTURE_PX, 0.5, 1.0))
+            table_images.append(random_crop(photos[name], rng, TABLE_TEXTURE_PX, 0.8, 1.0))
             table_families.append(f"photo:{name}")
     for kind in ("noise", "stripes"):
         for _ in range(TABLE_TEXTURES_PER_SOURCE):

@@ -35,7 +35,7 @@ the episode then terminates (so "the last 10 steps of the episode" are the held 
 
 **Variant ``realistic``** (``variant="realistic"``; everything above holds unless stated here).
 - Table top textured with a photograph (scikit-image's brick, gravel, grass, coffee wood) or a
-  procedural pattern (noise, stripes), tinted, repeated every 0.15-0.4 m at a random offset.
+  procedural pattern (noise, stripes), tinted, repeated (mirrored) every 0.45-0.7 m from a random offset.
 - Objects are box, sphere, cylinder, capsule or ``card`` (a flat 2.2-3.6 cm card lying on the
   table), each textured with a crop of a real photograph or a noise/stripes/checkers pattern
   (``tasks/textures.py``) under a mild random tint; each distractor takes, with probability
@@ -148,7 +148,7 @@ class UR5eVisualServoEnv(BaseEnv):
     OCCLUDER_PROB = 0.5
     OCCLUDER_COVER_RANGE = (0.15, 0.4)
     """Fraction of the target footprint's diameter that an occluding strip covers."""
-    TABLE_TILE_RANGE = (0.15, 0.4)
+    TABLE_TILE_RANGE = (0.45, 0.7)
     """Period (m) of the table texture."""
 
     def __init__(self, *args, robot_uids="ur5e_wrist_cam", variant: str = "default", num_distractors: int = 4,
