@@ -15,6 +15,8 @@ import argparse
 import json
 import time
 
+import _runtime_env  # noqa: F401  (before torch)
+
 import gymnasium as gym
 import numpy as np
 import torch

@@ -12,8 +12,11 @@ import argparse
 import json
 import time
 
+import _runtime_env  # noqa: F401  (before torch)
+
 import gymnasium as gym
 import numpy as np
+from tqdm import tqdm
 
 import tasks
 from pipeline.expert import MinkExpert, inject_noise
@@ -37,7 +40,7 @@ def main():
     rng = np.random.default_rng(args.seed)
     successes, final_px, final_height, first_step, lengths = [], [], [], [], []
     start, steps = time.time(), 0
-    for i in range(args.episodes):
+    for i in tqdm(range(args.episodes), unit="episode"):
         obs, _ = env.reset(seed=args.seed + i)
         first = None
         for t in range(1, env.unwrapped.HORIZON + 1):
@@ -53,7 +56,7 @@ def main():
         first_step.append(np.nan if first is None else first)
         lengths.append(t)
         if not successes[-1]:
-            print(f"seed {args.seed + i}: failed, final error {final_px[-1]:.2f} px, "
+            tqdm.write(f"seed {args.seed + i}: failed, final error {final_px[-1]:.2f} px, "
                   f"height error {100 * final_height[-1]:.2f} cm after {t} steps")
     summary = dict(variant=args.variant, episodes=args.episodes, axes=axes, noise=args.noise,
                    success_rate=round(float(np.mean(successes)), 4),

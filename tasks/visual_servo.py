@@ -399,7 +399,7 @@ class UR5eVisualServoEnv(BaseEnv):
             heights = rng.uniform(*self.START_HEIGHT_RANGE)
             self._set_robot(np.stack([camera_height_qpos(h) for h in heights]))
             self.start_height[env_idx] = common.to_tensor(heights, device=self.device).float()
-            self._place_clutter(env_idx, rng, xy, yaw)
+            self._place_clutter(env_idx, rng, xy)
         self._episode_return[env_idx] = 0
         self._out_of_view_count[env_idx] = 0
         self._in_thresh_streak[env_idx] = 0
@@ -440,7 +440,7 @@ class UR5eVisualServoEnv(BaseEnv):
         if self.gpu_sim_enabled:
             self._gpu_sync()
 
-    def _place_clutter(self, env_idx: torch.Tensor, rng: BatchedRNG, xy: np.ndarray, yaw: np.ndarray):
+    def _place_clutter(self, env_idx: torch.Tensor, rng: BatchedRNG, xy: np.ndarray):
         """Servo-phase clutter: with probability OCCLUDER_PROB strip 0 lies across the target (just above
         its top), covering a fraction in OCCLUDER_COVER_RANGE of its footprint's diameter; the others
         (and strip 0 otherwise) lie flat on free table space, each slightly higher than the previous so
@@ -449,6 +449,7 @@ class UR5eVisualServoEnv(BaseEnv):
         pose = np.zeros((b, n, 7))
         pose[..., 3] = 1.0
         cover = np.zeros(b)
+        home = self._home_ground_xy()
         for row, (i, r) in enumerate(zip(env_idx.tolist(), rng.rngs)):
             footprint, top = self._object_footprint[i], 2 * self._object_rest_z[i].cpu().numpy()
             for k in range(n):
@@ -461,7 +462,7 @@ class UR5eVisualServoEnv(BaseEnv):
                     z = top[0] + rs.CARD_HALF_THICKNESS + 2e-4
                     heading = angle + np.pi / 2  # the strip's long side across the offset direction
                 else:
-                    centre, z, heading = self._free_table_spot(r, xy[row], footprint, np.hypot(*half))
+                    centre, z, heading = self._free_table_spot(r, home, xy[row], footprint, np.hypot(*half))
                     z += (1 + 2.5 * k) * rs.CARD_HALF_THICKNESS
                 pose[row, k, :3] = [*centre, z]
                 pose[row, k, 3:] = [np.cos(heading / 2), 0, 0, np.sin(heading / 2)]
@@ -472,11 +473,11 @@ class UR5eVisualServoEnv(BaseEnv):
         if self.gpu_sim_enabled:
             self._gpu_sync()
 
-    def _free_table_spot(self, rng: np.random.RandomState, xy: np.ndarray, footprint: np.ndarray,
+    def _free_table_spot(self, rng: np.random.RandomState, home: np.ndarray, xy: np.ndarray, footprint: np.ndarray,
                          radius: float, tries: int = 50):
-        """(centre xy, z = 0, heading) of a strip of bounding radius ``radius`` on the table, clear of
-        every object footprint; after ``tries`` misses the strip is parked under the table."""
-        home = self._home_ground_xy()
+        """(centre xy, z = 0, heading) of a strip of bounding radius ``radius`` within the spawn square
+        around ``home`` (m), clear of every object footprint; after ``tries`` misses the strip is
+        parked under the table."""
         for _ in range(tries):
             centre = home + rng.uniform(-self._spawn_half_range, self._spawn_half_range, 2)
             if np.all(np.linalg.norm(xy - centre, axis=-1) >= footprint + radius + 0.005):
