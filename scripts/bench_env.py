@@ -4,7 +4,10 @@ rendered every step (random actions), reset time, and where a step's time goes.
     python scripts/bench_env.py [--variant default realistic]
 
 Every variant named is measured in the same run, one after the other (compare variants only
-within a run). Last printed line: one JSON object, ``{"variants": {NAME: {...}}}``.
+within a run). With several variants, ``paired`` then times them again with all envs alive and
+their steps (random actions) and resets interleaved, so a change in the machine's load hits
+them alike; its ratios against the first variant are the figure to compare on a busy machine.
+Last printed line: one JSON object, ``{"variants": {NAME: {...}}, "paired": {...}}``.
 
 The raw-render baseline (SAPIEN update_render + take_picture + read back, the floor for any
 env that renders every step) is measured in the same run, so ``step_vs_raw_render`` is a ratio
@@ -95,6 +98,36 @@ def bench_variant(variant: str, args) -> dict:
     )
 
 
+def paired(variants: list[str], args, rounds: int = 300, reset_every: int = 30) -> dict:
+    """Median step and reset time per variant with the variants' steps interleaved (see the docstring)."""
+    envs = {v: gym.make(tasks.ENV_ID, variant=v) for v in variants}
+    rng = np.random.default_rng(args.seed)
+    step_s, reset_s = {v: [] for v in variants}, {v: [] for v in variants}
+    for env in envs.values():
+        env.reset(seed=args.seed)
+        env.action_space.seed(args.seed)
+    for t in range(rounds):
+        seed = int(rng.integers(1 << 30))
+        for v, env in envs.items():
+            action = env.action_space.sample()
+            t0 = time.perf_counter()
+            _, _, terminated, truncated, _ = env.step(action)
+            step_s[v].append(time.perf_counter() - t0)
+            if terminated.any() or truncated.any() or t % reset_every == reset_every - 1:
+                t0 = time.perf_counter()
+                env.reset(seed=seed)
+                reset_s[v].append(time.perf_counter() - t0)
+    for env in envs.values():
+        env.close()
+    result = {v: dict(step_ms=round(1e3 * float(np.median(step_s[v])), 2), reset_s=round(float(np.median(reset_s[v])), 4))
+              for v in variants}
+    first = variants[0]
+    for v in variants[1:]:
+        result[f"{v}_over_{first}"] = dict(step=round(result[v]["step_ms"] / result[first]["step_ms"], 3),
+                                           reset=round(result[v]["reset_s"] / result[first]["reset_s"], 3))
+    return result
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variant", nargs="+", choices=VARIANTS, default=["default"],
@@ -109,7 +142,10 @@ def main():
     for variant in args.variant:
         results[variant] = bench_variant(variant, args)
         print(variant, json.dumps(results[variant]), flush=True)
-    print(json.dumps(dict(variants=results, steps=args.steps, threads=args.threads)))
+    summary = dict(variants=results, steps=args.steps, threads=args.threads)
+    if len(args.variant) > 1:
+        summary["paired"] = paired(args.variant, args)
+    print(json.dumps(summary))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,8 @@ stripes at a random angle and period) and ``checkers`` (a rotated checkerboard).
 **Families.** Every texture belongs to a family: ``photo:<source>`` or one of the procedural
 kinds. A distractor "of the target's family" gets another texture of the same family (another
 crop of the same photograph, or another pattern of the same kind), so it looks alike without
-being a copy.
+being a copy. Grey photographs are painted with a saturated colour by the scene (a mild tint
+would leave them as grey as the brick, gravel and grass table tops).
 
 ``texture_bank()`` builds one fixed, seeded set of images per process (``BANK_SEED``): episodes
 choose among them, so per-episode scene randomness stays in the task's RNG and no texture is
@@ -43,11 +44,13 @@ BANK_SEED = 20261214
 
 @dataclass(frozen=True)
 class TextureBank:
-    """Fixed texture images. ``object_images[k]`` (128x128x3 uint8) has family ``object_families[k]``;
-    ``table_images[k]`` (512x512x3 uint8) has family ``table_families[k]``."""
+    """Fixed texture images. ``object_images[k]`` (128x128x3 uint8) has family ``object_families[k]``
+    (``object_grey[k]``: it is a grey photograph); ``table_images[k]`` (512x512x3 uint8) has family
+    ``table_families[k]``."""
 
     object_images: tuple
     object_families: tuple
+    object_grey: tuple
     table_images: tuple
     table_families: tuple
 
@@ -138,7 +141,9 @@ def texture_bank() -> TextureBank:
         for _ in range(TABLE_TEXTURES_PER_SOURCE):
             table_images.append(procedural_image(kind, rng, TABLE_TEXTURE_PX))
             table_families.append(kind)
-    return TextureBank(tuple(object_images), tuple(object_families), tuple(table_images), tuple(table_families))
+    grey = tuple(bool(np.all(im == im[..., :1])) and family.startswith("photo:")
+                 for im, family in zip(object_images, object_families))
+    return TextureBank(tuple(object_images), tuple(object_families), grey, tuple(table_images), tuple(table_families))
 
 
 @lru_cache(maxsize=1)

@@ -38,7 +38,7 @@ the episode then terminates (so "the last 10 steps of the episode" are the held 
   procedural pattern (noise, stripes), tinted, repeated (mirrored) every 0.45-0.7 m from a random offset.
 - Objects are box, sphere, cylinder, capsule or ``card`` (a flat 2.2-3.6 cm card lying on the
   table), each textured with a crop of a real photograph or a noise/stripes/checkers pattern
-  (``tasks/textures.py``) under a mild random tint; each distractor takes, with probability
+  (``tasks/textures.py``) under a mild random tint (grey photographs: a saturated paint); each distractor takes, with probability
   SAME_FAMILY_PROB, another texture of the target's family (same photograph or pattern kind).
 - ``num_clutter`` flat strips (clutter) appear in the servo phase only (the template shows the
   target unoccluded): with probability OCCLUDER_PROB the first one lies across the target,
@@ -271,11 +271,11 @@ class UR5eVisualServoEnv(BaseEnv):
         sizes = rng.uniform(0.0, 1.0, size=(n_obj, 3))
         textures = rng.randint(0, n_tex, size=n_obj)
         same_family = rng.uniform(0, 1, size=n_obj) < self.SAME_FAMILY_PROB
-        tints = 1 - rng.uniform(0, 0.3, size=(n_obj, 3))
         for i, r in enumerate(rng.rngs):  # distractors of the target's texture family
             members = np.setdiff1d(bank.family_members(bank.object_families[textures[i, 0]]), textures[i, :1])
             for j in np.flatnonzero(same_family[i, 1:]) + 1:
                 textures[i, j] = members[r.randint(len(members))]
+        tints = self._texture_tints(rng, textures)
         rest_z = np.zeros((self.num_envs, n_obj))
         footprint = np.zeros((self.num_envs, n_obj))
         self.objects = []
@@ -292,7 +292,7 @@ class UR5eVisualServoEnv(BaseEnv):
 
         clutter_sizes = rng.uniform(0.0, 1.0, size=(self.num_clutter, 2))
         clutter_textures = rng.randint(0, n_tex, size=self.num_clutter)
-        clutter_tints = 1 - rng.uniform(0, 0.3, size=(self.num_clutter, 3))
+        clutter_tints = self._texture_tints(rng, clutter_textures)
         clutter_half = np.stack([0.018 + 0.012 * clutter_sizes[..., 0], 0.006 + 0.006 * clutter_sizes[..., 1]], -1)
         self.clutter = []
         for k in range(self.num_clutter):
@@ -307,6 +307,15 @@ class UR5eVisualServoEnv(BaseEnv):
         self._object_rest_z = common.to_tensor(rest_z, device=self.device).float()
         self._object_footprint = footprint
         self._clutter_half = clutter_half
+
+    @staticmethod
+    def _texture_tints(rng: BatchedRNG, textures: np.ndarray) -> np.ndarray:
+        """(num_envs, n, 3) base colours for object textures ``textures`` (num_envs, n): a mild tint
+        (each channel in [0.7, 1]) for colour images, a saturated paint for grey photographs."""
+        mild = 1 - rng.uniform(0, 0.3, size=(textures.shape[1], 3))
+        paint = np.stack([random_colours(r, textures.shape[1]) for r in rng.rngs])
+        grey = np.asarray(texture_bank().object_grey)[textures]
+        return np.where(grey[..., None], paint, mild)
 
     def _build_textured(self, kind: str, dims: dict, texture, tint, env: int, name: str, z: float) -> Actor:
         """One kinematic textured object of ``kind`` in sub-scene ``env`` (parked at height z)."""
