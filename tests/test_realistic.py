@@ -135,3 +135,14 @@ def test_success_needs_the_goal_height(env):
         if bool(terminated[0]):
             break
     assert bool(info["success"][0]) and abs(float(info["height_error"][0])) < UR5eVisualServoEnv.HEIGHT_TOL
+
+
+def test_realistic_without_clutter_or_distractors():
+    env = gym.make(ENV_ID, variant="realistic", num_clutter=0, num_distractors=0)
+    try:
+        obs, _ = env.reset(seed=4)
+        assert obs["extra"]["object_kinds"].shape == (1, 1) and float(obs["extra"]["occluder_cover"][0]) == 0.0
+        obs, *_ = env.step(np.zeros(3))
+        assert obs["sensor_data"]["wrist"]["rgb"].shape == (1, 256, 256, 3)
+    finally:
+        env.close()
