@@ -246,4 +246,7 @@ class SACAgent:
 
     @classmethod
     def load(cls, path: str | Path) -> "SACAgent":
-        return cls.from_state_dict(torch.load(path, weights_only=True))
+        """An agent from ``agent.pt`` / ``agent_bc.pt``, or from a run's ``checkpoint.pt`` (which nests
+        the agent under ``"agent"`` beside the replay buffer and logs)."""
+        state = torch.load(path, weights_only=True)
+        return cls.from_state_dict(state["agent"] if "agent" in state and "config" not in state else state)
