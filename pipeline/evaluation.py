@@ -12,24 +12,14 @@ seeds (``TRAIN_SEED_OFFSET`` + ...).
 
 from pathlib import Path
 
-import gymnasium as gym
 import torch
 from tqdm import tqdm
 
-import tasks
-from pipeline.perception.servo_state import ServoStateWrapper
-from pipeline.rollout import Episode, Policy, proportional_policy, run_episode, summarize
+from pipeline.rollout import Episode, Policy, proportional_policy, run_episodes, summarize
 
 EVAL_SEED_OFFSET = 1_000_000
 TRAIN_SEED_OFFSET = 500_000
 CONTROLLERS = ("checkpoint", "expert", "ibvs", "random")
-
-
-def make_servo_env(matcher: str = "cnn_mobilenet_v2", num_distractors: int = 4, reward_source: str = "true",
-                   obs_mode: str = "rgb", **task_kwargs) -> ServoStateWrapper:
-    """The task (single scene, CPU) wrapped so that ``obs["state"]`` is the matcher state s(t)."""
-    env = gym.make(tasks.ENV_ID, num_distractors=num_distractors, obs_mode=obs_mode, **task_kwargs)
-    return ServoStateWrapper(env, matcher=matcher, reward_source=reward_source)
 
 
 def agent_policy(agent) -> Policy:
@@ -55,15 +45,19 @@ def make_controller(name: str, env, checkpoint: Path | None = None, ibvs_gain: f
     if name == "random":
         generator = torch.Generator().manual_seed(seed)
         dim = env.unwrapped.single_action_space.shape[0]
-        return lambda obs: torch.rand(1, dim, generator=generator) * 2 - 1
+        return lambda obs: torch.rand(env.unwrapped.num_envs, dim, generator=generator) * 2 - 1
     raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLERS}")
 
 
 def evaluate(env, policy: Policy, num_episodes: int, seed_offset: int = EVAL_SEED_OFFSET,
              desc: str | None = None, record_first: bool = False) -> tuple[dict, list[Episode]]:
-    """Run ``num_episodes`` held-out episodes; returns (summary, episodes)."""
-    episodes = [run_episode(env, policy, seed_offset + i, record=record_first and i == 0)
-                for i in tqdm(range(num_episodes), desc=desc, unit="episode", leave=False, disable=desc is None)]
+    """Run ``num_episodes`` held-out episodes (seeds ``seed_offset + i``, on all of ``env``'s
+    parallel envs); returns (summary, episodes in seed order). ``record_first`` keeps the first
+    episode's images for pictures."""
+    seeds = [seed_offset + i for i in range(num_episodes)]
+    episodes = list(tqdm(run_episodes(env, policy, seeds, record={seed_offset} if record_first else False),
+                         total=num_episodes, desc=desc,
+                         unit="episode", leave=False, disable=desc is None))
     return summarize(episodes), episodes
 
 

@@ -1,7 +1,14 @@
-"""Episode rollouts and the servoing metrics every script reports.
+"""The one episode loop (collection, training, evaluation, the matching benchmark) and its metrics.
 
-A *policy* maps the env's batched observation dict (torch, leading dim 1; with key ``"state"``
-when the env is wrapped by the matcher state wrapper) to an action of shape (1, action_dim).
+A *policy* maps the env's batched observation dict (torch, leading dim ``num_envs``; with key
+``"state"`` on the servo env of ``pipeline.servo_env``) to actions of shape (num_envs, action_dim).
+A policy with per-episode state also has ``reset(env_indices, seeds)``, called right after those
+envs were reset for those seeds.
+
+``run_episodes(env, policy, seeds)`` keeps every env of a batched env busy: env i runs seed after
+seed (partial resets), and finished episodes are yielded in seed order. With one env the loop is
+reset(seed) -> (policy, step)* -> yield, and the next reset only happens after the consumer
+resumes the generator, so it may use the env in between (training evaluates on it).
 
 Metrics of one episode (design.md "Success"):
 - ``success``: the env's success flag at the end (true error below the threshold for the last
@@ -9,14 +16,16 @@ Metrics of one episode (design.md "Success"):
 - ``final_px_error``: ||true error|| in pixels at the last step;
 - ``steps_to_threshold``: the first step (1-based) whose true error was below the threshold,
   ``None`` if never;
-- ``return`` and ``length`` (steps).
+- ``episode_return`` and ``length`` (steps).
 """
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Collection, Iterator, Sequence
 
 import numpy as np
 import torch
+
+from tasks.visual_servo import wrist_rgb
 
 Policy = Callable[[dict], torch.Tensor]
 
@@ -30,51 +39,135 @@ class Episode:
     episode_return: float = 0.0
     length: int = 0
     frames: list = field(default_factory=list)
-    """Wrist RGB frames (H, W, 3) uint8, first = after reset; only when recorded."""
+    """Per-step records that ``on_step`` callbacks append (collection: dataset frames)."""
+    images: list = field(default_factory=list)
+    """With ``record``: wrist RGB frames (H, W, 3) uint8, first = after reset."""
     true_px: list = field(default_factory=list)
-    """True target centre (x, y) in pixels per recorded frame."""
+    """With ``record``: true target centre (x, y) in pixels per recorded image."""
     matched_px: list = field(default_factory=list)
-    """Matcher peak (x, y) in pixels per recorded frame (only with the state wrapper)."""
+    """With ``record``: matcher peak (x, y) in pixels per recorded image (servo env only)."""
     scores: list = field(default_factory=list)
     template: np.ndarray | None = None
+    final_obs: dict | None = None
+    """With ``keep_final_obs``: this env's last observation (leading dim 1, copied)."""
 
     def metrics(self) -> dict:
         return dict(seed=self.seed, success=self.success, final_px_error=self.final_px_error,
                     steps_to_threshold=self.steps_to_threshold, episode_return=self.episode_return, length=self.length)
 
 
-def _record(episode: Episode, obs: dict):
-    episode.frames.append(obs["sensor_data"]["wrist"]["rgb"][0].cpu().numpy())
-    episode.true_px.append(obs["extra"]["target_pixel"][0].cpu().numpy())
+@dataclass
+class Step:
+    """One control step of one env, as ``on_step`` callbacks receive it. ``obs`` (before the
+    action), ``action``, ``info`` and ``next_obs`` are the batched tensors; ``env_index`` is the row."""
+    episode: Episode
+    env_index: int
+    obs: dict
+    action: torch.Tensor
+    reward: float
+    terminated: bool
+    truncated: bool
+    info: dict
+    next_obs: dict
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated
+
+
+def _row(tree, i: int):
+    if isinstance(tree, dict):
+        return {k: _row(v, i) for k, v in tree.items()}
+    return tree[i:i + 1].clone() if isinstance(tree, torch.Tensor) else tree
+
+
+def _record(episode: Episode, obs: dict, i: int):
+    episode.images.append(wrist_rgb(obs)[i].cpu().numpy())
+    episode.true_px.append(obs["extra"]["target_pixel"][i].cpu().numpy())
     if "matched_px" in obs:
-        episode.matched_px.append(obs["matched_px"][0].cpu().numpy())
-        episode.scores.append(float(obs["state"][0, 2]))
+        episode.matched_px.append(obs["matched_px"][i].cpu().numpy())
+        episode.scores.append(float(obs["state"][i, 2]))
 
 
-def run_episode(env, policy: Policy, seed: int, record: bool = False) -> Episode:
-    """Roll out one seeded episode in a single-scene env until it terminates or is truncated."""
-    obs, _ = env.reset(seed=seed)
-    episode = Episode(seed=seed, template=obs["extra"]["template"][0].cpu().numpy() if record else None)
-    if record:
-        _record(episode, obs)
-    info = {}
-    while True:
-        obs, reward, terminated, truncated, info = env.step(policy(obs))
-        episode.length += 1
-        episode.episode_return += float(reward[0])
-        if episode.steps_to_threshold is None and bool(info["within_threshold"][0]):
-            episode.steps_to_threshold = episode.length
-        if record:
-            _record(episode, obs)
-        if bool(terminated[0]) or bool(truncated[0]):
-            break
-    episode.success = bool(info.get("success", torch.zeros(1))[0])
-    episode.final_px_error = float(info["px_error"][0]) if "px_error" in info else float("nan")
-    return episode
+def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[Step], None] | None = None,
+                 record: bool | Collection[int] = False, max_steps: int | None = None,
+                 keep_final_obs: bool = False) -> Iterator[Episode]:
+    """Roll out one episode per seed on all envs of ``env``; yield them in seed order.
+
+    Args:
+        on_step: called after every env step of every running episode (``Step``).
+        record: keep images and pixel positions per step (``Episode.images`` ...) for pictures: of
+            every episode (``True``) or of the episodes whose seeds are given.
+        max_steps: end an episode after this many steps even if the env has not (the episode is
+            then neither terminated nor truncated by the env; ``length`` says where it stopped).
+        keep_final_obs: keep each episode's last observation (``Episode.final_obs``).
+    """
+    num_envs = getattr(env.unwrapped, "num_envs", 1)
+    pending = list(seeds)[::-1]
+    running: dict[int, Episode] = {}
+    finished: dict[int, Episode] = {}
+    order = list(seeds)
+    next_to_yield = 0
+    obs = None
+    recording: set[int] = set()  # env indices whose running episode is recorded
+
+    def start(indices: list[int]):
+        nonlocal obs
+        starting = [pending.pop() for _ in indices]
+        if num_envs == 1:
+            obs, _ = env.reset(seed=starting[0])
+        else:
+            reset_obs, _ = env.reset(seed=starting, options={"env_idx": indices})
+            obs = reset_obs
+        for i, seed in zip(indices, starting):
+            episode = running[i] = Episode(seed=seed)
+            recording.discard(i)
+            if record is True or (record and seed in record):
+                recording.add(i)
+                episode.template = obs["extra"]["template"][i].cpu().numpy()
+                _record(episode, obs, i)
+        if hasattr(policy, "reset"):
+            policy.reset(indices, starting)
+
+    start(list(range(min(num_envs, len(pending)))))
+    while running:
+        action = policy(obs)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        ended = []
+        for i, episode in list(running.items()):
+            episode.length += 1
+            episode.episode_return += float(reward[i])
+            if episode.steps_to_threshold is None and bool(info["within_threshold"][i]):
+                episode.steps_to_threshold = episode.length
+            step = Step(episode, i, obs, action, float(reward[i]), bool(terminated[i]), bool(truncated[i]), info,
+                        next_obs)
+            if on_step is not None:
+                on_step(step)
+            if i in recording:
+                _record(episode, next_obs, i)
+            if step.done or (max_steps is not None and episode.length >= max_steps):
+                episode.success = bool(info["success"][i])
+                episode.final_px_error = float(info["px_error"][i])
+                if keep_final_obs:
+                    episode.final_obs = _row(next_obs, i)
+                finished[episode.seed] = running.pop(i)
+                ended.append(i)
+        obs = next_obs
+        while next_to_yield < len(order) and order[next_to_yield] in finished:
+            yield finished.pop(order[next_to_yield])
+            next_to_yield += 1
+        restart = ended[:len(pending)]
+        if restart:
+            start(restart)
+
+
+def run_episode(env, policy: Policy, seed: int, **kwargs) -> Episode:
+    """One seeded episode (``run_episodes`` with a single seed; same keyword arguments)."""
+    return next(run_episodes(env, policy, [seed], **kwargs))
 
 
 def summarize(episodes: list[Episode]) -> dict:
-    """Success rate, median final pixel error, median steps to threshold, mean return."""
+    """Success rate, median final pixel error, median steps to threshold, mean return and length."""
     steps = [e.steps_to_threshold for e in episodes if e.steps_to_threshold is not None]
     return dict(
         episodes=len(episodes),

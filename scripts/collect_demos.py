@@ -10,17 +10,19 @@ episode is kept and the dataset still loads. The run's config
 is appended to ``<root>/collect_runs.json``. Last printed line: one JSON summary.
 """
 
-import argparse
 import json
 import signal
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import _runtime_env  # noqa: F401,E402  (before torch)
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from pipeline.data import DemoWriter, SchemaMismatchError  # noqa: E402
@@ -29,36 +31,46 @@ from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
 DEFAULT_NAME = "ur5e_servo_demos"
 
 
-def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=100, help="episodes to record in this run")
-    parser.add_argument("--root", type=Path, default=None, help=f"dataset directory (default datasets/{DEFAULT_NAME})")
-    parser.add_argument("--repo-id", default=None, help="LeRobot repo id (default local/<root name>)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
-    parser.add_argument("--noise", type=float, default=0.0, help="DART noise std on executed actions (0 = none)")
-    parser.add_argument("--num-envs", type=int, default=1, help="parallel simulator processes")
-    parser.add_argument("--matcher", default="cnn_mobilenet_v2", help="matcher producing observation.state")
-    parser.add_argument("--num-distractors", type=int, default=4)
-    parser.add_argument("--with-vz", action="store_true", help="3-axis action (v_x, v_y, v_z)")
-    group = parser.add_mutually_exclusive_group()
-    group.add_argument("--resume", action="store_true", help="append to an existing dataset of the same schema")
-    group.add_argument("--overwrite", action="store_true", help="delete an existing dataset at --root first")
-    args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error("--episodes must be >= 1")
-    if args.noise < 0:
-        parser.error("--noise must be >= 0")
-    args.root = args.root or Path("datasets") / DEFAULT_NAME
+@dataclass
+class CollectArgs:
+    episodes: int = 100
+    """Episodes to record in this run."""
+    root: Path = Path("datasets") / DEFAULT_NAME
+    """Dataset directory."""
+    repo_id: str | None = None
+    """LeRobot repo id stored in the metadata (default local/<root name>)."""
+    seed: int = 0
+    """Seed of the first episode; episode i uses seed + i (after the existing ones with --resume)."""
+    num_envs: int = 1
+    """Parallel simulator processes (each with its own matcher)."""
+    resume: bool = False
+    """Append to an existing dataset of the same schema."""
+    overwrite: bool = False
+    """Delete an existing dataset at --root first."""
+    verbose: bool = False
+    """Let third-party warnings and logs through."""
+    data: Annotated[CollectConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=CollectConfig)
+
+
+def parse_args(argv=None) -> CollectArgs:
+    args = tyro.cli(CollectArgs, args=argv, description=__doc__)
+    problems = [message for failed, message in (
+        (args.episodes < 1, "--episodes must be >= 1"),
+        (args.num_envs < 1, "--num-envs must be >= 1"),
+        (args.data.noise < 0, "--noise must be >= 0"),
+        (args.resume and args.overwrite, "--resume and --overwrite exclude each other"),
+    ) if failed]
+    if problems:
+        sys.exit("collect_demos: " + "; ".join(problems))
     return args
 
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    config = CollectConfig(matcher=args.matcher, noise=args.noise, num_distractors=args.num_distractors,
-                           control_mode="pd_tool_vel_z" if args.with_vz else "pd_tool_vel",
-                           torch_threads=1 if args.num_envs > 1 else 2)
+    config = args.data
+    torch.set_num_threads(1 if args.num_envs > 1 else 2)  # workers have one thread each
     try:
-        writer = DemoWriter(args.root, args.repo_id, num_axes=3 if args.with_vz else 2,
+        writer = DemoWriter(args.root, args.repo_id, num_axes=3 if config.control_mode == "pd_tool_vel_z" else 2,
                             resume=args.resume, overwrite=args.overwrite)
     except (FileExistsError, SchemaMismatchError, ValueError) as error:
         sys.exit(f"collect_demos: {error}")
@@ -66,7 +78,7 @@ def main(argv=None) -> dict:
     with writer:
         first_seed = args.seed + (writer.num_episodes if args.resume else 0)
         seeds = list(range(first_seed, first_seed + args.episodes))
-        _record_run(args, config, seeds)
+        _record_run(args, seeds)
         progress = tqdm(expert_episodes(seeds, config, args.num_envs), total=len(seeds), unit="episode")
         stop = _StopOnCtrlC()
         try:
@@ -119,12 +131,12 @@ class _StopOnCtrlC:
         signal.signal(signal.SIGINT, self._previous)
 
 
-def _record_run(args, config: CollectConfig, seeds: list[int]):
+def _record_run(args: CollectArgs, seeds: list[int]):
     """Append this run's arguments to ``<root>/collect_runs.json`` (next to the data they produced)."""
     path = args.root / "collect_runs.json"
     runs = json.loads(path.read_text()) if path.exists() else []
-    runs.append(dict(args={k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-                     config=asdict(config), seeds=[seeds[0], seeds[-1]], started=time.strftime("%Y-%m-%dT%H:%M:%S")))
+    runs.append(dict(args=json.loads(json.dumps(asdict(args), default=str)), seeds=[seeds[0], seeds[-1]],
+                     started=time.strftime("%Y-%m-%dT%H:%M:%S")))
     path.write_text(json.dumps(runs, indent=2))
 
 

@@ -10,11 +10,10 @@
     python scripts/demo.py --out reports/demo            # what `make demo` runs
 """
 
-import argparse
 import json
-import os
 import shutil
 import sys
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import _runtime_env  # noqa: F401,E402  (before torch)
@@ -22,25 +21,37 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import collect_demos  # noqa: E402
 import evaluate as evaluate_script  # noqa: E402
+import tyro  # noqa: E402
 
 from pipeline.evaluation import markdown_table  # noqa: E402
 from pipeline.rl.train import TrainConfig, train  # noqa: E402
 
 
+@dataclass
+class DemoArgs:
+    out: Path = Path("reports/demo")
+    """Report folder (replaced if it exists)."""
+    demos: int = 20
+    """Expert episodes to record."""
+    online_episodes: int = 30
+    """Online SAC episodes per training run."""
+    eval_episodes: int = 20
+    """Held-out episodes per controller."""
+    seed: int = 0
+    """Seed of the demos and of the training runs."""
+    skip_scratch: bool = False
+    """Leave out SAC from scratch (saves ~7 min)."""
+    verbose: bool = False
+    """Let third-party warnings and logs through."""
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path("reports/demo"))
-    parser.add_argument("--demos", type=int, default=20, help="expert episodes to record")
-    parser.add_argument("--online-episodes", type=int, default=30)
-    parser.add_argument("--eval-episodes", type=int, default=20)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--skip-scratch", action="store_true", help="leave out SAC from scratch (saves ~7 min)")
-    args = parser.parse_args(argv)
+    args = tyro.cli(DemoArgs, args=argv, description=__doc__)
     if args.out.exists():
         print(f"demo: replacing the previous report in {args.out}")
         shutil.rmtree(args.out)
     args.out.mkdir(parents=True)
-    (args.out / "config.json").write_text(json.dumps(vars(args), default=str, indent=2))
+    (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
 
     print("== 1/4 expert demonstrations")
     demos = args.out / "demos"

@@ -10,64 +10,88 @@ matcher's peak marked) to --out; prints one JSON line per controller, the last l
 them together.
 """
 
-import argparse
 import json
+import sys
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import _runtime_env  # noqa: F401,E402  (before torch)
 
 import torch  # noqa: E402
+import tyro  # noqa: E402
 
-from pipeline.evaluation import CONTROLLERS, EVAL_SEED_OFFSET, evaluate, make_controller, make_servo_env, markdown_table  # noqa: E402
+from pipeline.evaluation import CONTROLLERS, EVAL_SEED_OFFSET, evaluate, make_controller, markdown_table  # noqa: E402
+from pipeline.perception import DEFAULT_MATCHER, MatcherName  # noqa: E402
+from pipeline.servo_env import make_servo_env  # noqa: E402
 from pipeline.viz import pick_frames, save_servo_strip  # noqa: E402
+from tasks import Variant  # noqa: E402
+from tasks.ur5e import WRIST_CAMERA_SIZE  # noqa: E402
 
 
-def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", nargs="+", default=[], metavar="[LABEL=]PATH",
-                        help="agents from train_sac.py (agent.pt, agent_bc.pt); LABEL defaults to the run directory")
-    parser.add_argument("--controllers", nargs="+", choices=CONTROLLERS, default=None,
-                        help="default: checkpoint (if given), expert, ibvs, random")
-    parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--seed-offset", type=int, default=EVAL_SEED_OFFSET, help="first held-out seed")
-    parser.add_argument("--matcher", default="cnn_mobilenet_v2")
-    parser.add_argument("--ibvs-gain", type=float, default=10.0)
-    parser.add_argument("--out", type=Path, default=Path("reports/eval"))
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args(argv)
-    args.checkpoints = {}
+@dataclass
+class EvalArgs:
+    checkpoint: tuple[str, ...] = ()
+    """Agents from train_sac.py as [LABEL=]PATH (agent.pt, agent_bc.pt or checkpoint.pt); LABEL
+    defaults to the run directory's name."""
+    controllers: tuple[Literal[CONTROLLERS], ...] | None = None
+    """Controllers to evaluate (default: checkpoint if given, expert, ibvs, random)."""
+    episodes: int = 100
+    """Held-out episodes per controller."""
+    seed_offset: int = EVAL_SEED_OFFSET
+    """First held-out seed."""
+    matcher: MatcherName = DEFAULT_MATCHER
+    """Matcher producing the state s(t)."""
+    variant: Variant = "default"
+    """Task variant."""
+    num_envs: int = 1
+    """Parallel envs (CPU: worker processes); results do not depend on it."""
+    ibvs_gain: float = 10.0
+    """Proportional gain of the IBVS law (action per normalised error)."""
+    out: Path = Path("reports/eval")
+    """Output directory: results.json, results.md, strip_<controller>.png, config.json."""
+    threads: int = 2
+    """Torch CPU threads."""
+    verbose: bool = False
+    """Let third-party warnings and logs through."""
+
+
+def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
+    """The arguments, the checkpoints by label and the controllers to run."""
+    args = tyro.cli(EvalArgs, args=argv, description=__doc__)
+    checkpoints = {}
     for item in args.checkpoint:
         label, _, path = item.rpartition("=")
         path = Path(path)
         if not path.is_file():
-            parser.error(f"--checkpoint {path} is not a file (train one with scripts/train_sac.py)")
-        args.checkpoints[label or path.parent.name] = path
-    if args.controllers is None:
-        args.controllers = (["checkpoint"] if args.checkpoints else []) + ["expert", "ibvs", "random"]
-    if "checkpoint" in args.controllers and not args.checkpoints:
-        parser.error("controller 'checkpoint' needs --checkpoint PATH")
-    return args
+            sys.exit(f"evaluate: --checkpoint {path} is not a file (train one with scripts/train_sac.py)")
+        checkpoints[label or path.parent.name] = path
+    controllers = list(args.controllers or (["checkpoint"] if checkpoints else []) + ["expert", "ibvs", "random"])
+    if "checkpoint" in controllers and not checkpoints:
+        sys.exit("evaluate: controller 'checkpoint' needs --checkpoint PATH")
+    if args.episodes < 1 or args.num_envs < 1:
+        sys.exit("evaluate: --episodes and --num-envs must be >= 1")
+    return args, checkpoints, controllers
 
 
 def main(argv=None) -> dict:
-    args = parse_args(argv)
+    args, checkpoints, controllers = parse_args(argv)
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "config.json").write_text(json.dumps(vars(args), default=str, indent=2))
-    env = make_servo_env(args.matcher)
+    (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
+    env = make_servo_env(args.matcher, variant=args.variant, num_envs=args.num_envs)
     results = {}
     try:
-        runs = [(label, "checkpoint", path) for label, path in args.checkpoints.items()
-                if "checkpoint" in args.controllers]
-        runs += [(name, name, None) for name in args.controllers if name != "checkpoint"]
+        runs = [(label, "checkpoint", path) for label, path in checkpoints.items() if "checkpoint" in controllers]
+        runs += [(name, name, None) for name in controllers if name != "checkpoint"]
         for name, controller, checkpoint in runs:
             policy = make_controller(controller, env, checkpoint=checkpoint, ibvs_gain=args.ibvs_gain)
             summary, episodes = evaluate(env, policy, args.episodes, args.seed_offset, desc=name, record_first=True)
             results[name] = summary
             first = episodes[0]
-            idx = pick_frames(len(first.frames))
-            save_servo_strip(args.out / f"strip_{name}.png", [first.frames[i] for i in idx], idx, first.template,
-                             (128.0, 128.0), [first.true_px[i] for i in idx],
+            idx = pick_frames(len(first.images))
+            save_servo_strip(args.out / f"strip_{name}.png", [first.images[i] for i in idx], idx, first.template,
+                             (WRIST_CAMERA_SIZE / 2, WRIST_CAMERA_SIZE / 2), [first.true_px[i] for i in idx],
                              matched_px=[first.matched_px[i] for i in idx], scores=[first.scores[i] for i in idx],
                              title=f"{name}, seed {first.seed}")
             print(json.dumps({"controller": name, **summary}))

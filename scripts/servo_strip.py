@@ -2,39 +2,56 @@
 and save a PNG strip (and an MP4) of the wrist camera with the target and desired point marked.
 
     python scripts/servo_strip.py --seed 0 --out reports/servo_strip
+
+Last printed line: JSON with the file paths and the episode's metrics.
 """
 
-import argparse
 import json
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import gymnasium as gym
-import imageio.v2 as imageio
+import _runtime_env  # noqa: F401  (before torch)
 
-import tasks
-from pipeline.rollout import proportional_policy, run_episode
-from pipeline.viz import pick_frames, save_servo_strip
+import gymnasium as gym  # noqa: E402
+import imageio.v2 as imageio  # noqa: E402
+import tyro  # noqa: E402
+
+import tasks  # noqa: E402
+from pipeline.rollout import proportional_policy, run_episode  # noqa: E402
+from pipeline.viz import pick_frames, save_servo_strip  # noqa: E402
+from tasks.ur5e import WRIST_CAMERA_SIZE  # noqa: E402
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--gain", type=float, default=10.0)
-    parser.add_argument("--out", type=Path, default=Path("reports/servo_strip"))
-    args = parser.parse_args()
+@dataclass
+class StripArgs:
+    seed: int = 0
+    """Episode seed."""
+    gain: float = 10.0
+    """Proportional gain (action per normalised error)."""
+    variant: tasks.Variant = "default"
+    """Task variant."""
+    out: Path = Path("reports/servo_strip")
+    """Output directory (PNG strip, MP4, config.json)."""
+    verbose: bool = False
+    """Let third-party warnings and logs through."""
 
-    env = gym.make(tasks.ENV_ID)
+
+def main(argv=None) -> dict:
+    args = tyro.cli(StripArgs, args=argv, description=__doc__)
+    env = gym.make(tasks.ENV_ID, variant=args.variant)
     episode = run_episode(env, proportional_policy(args.gain), seed=args.seed, record=True)
     env.close()
     args.out.mkdir(parents=True, exist_ok=True)
-    idx = pick_frames(len(episode.frames))
-    strip = save_servo_strip(args.out / f"servo_seed{args.seed}.png", [episode.frames[i] for i in idx], idx,
-                             episode.template, (128.0, 128.0), [episode.true_px[i] for i in idx],
-                             title=f"P control on the true error, seed {args.seed}")
+    idx = pick_frames(len(episode.images))
+    strip = save_servo_strip(args.out / f"servo_seed{args.seed}.png", [episode.images[i] for i in idx], idx,
+                             episode.template, (WRIST_CAMERA_SIZE / 2, WRIST_CAMERA_SIZE / 2),
+                             [episode.true_px[i] for i in idx], title=f"P control on the true error, seed {args.seed}")
     video = args.out / f"servo_seed{args.seed}.mp4"
-    imageio.mimwrite(video, episode.frames, fps=10, macro_block_size=1)
-    (args.out / "config.json").write_text(json.dumps(vars(args), default=str, indent=2))
-    print(json.dumps(dict(strip=str(strip), video=str(video), **episode.metrics())))
+    imageio.mimwrite(video, episode.images, fps=10, macro_block_size=1)
+    (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
+    result = dict(strip=str(strip), video=str(video), **episode.metrics())
+    print(json.dumps(result))
+    return result
 
 
 if __name__ == "__main__":

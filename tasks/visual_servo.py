@@ -34,7 +34,7 @@ episode's return exactly FAIL_RETURN (-200). Horizon 200 steps (10 Hz control).
 the episode then terminates (so "the last 10 steps of the episode" are the held ones).
 """
 
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -52,8 +52,17 @@ from mani_skill.utils.structs.types import SimConfig
 from tasks.ur5e import (CAMERA_OPTICAL_LINK, HOME_QPOS, WRIST_CAMERA_FOV, WRIST_CAMERA_SIZE, WRIST_CAMERA_UID,
                         UR5eWristCam)
 
+VARIANTS = ("default",)
+"""Task conditions selectable with ``gym.make(ENV_ID, variant=...)`` (design.md "Task variants")."""
+Variant = Literal[VARIANTS]
+"""A variant name, as a type (command lines list the choices)."""
 OBJECT_KINDS = ("box", "sphere", "cylinder", "capsule")
 TEMPLATE_SIZE = 32
+
+
+def wrist_rgb(obs: dict) -> torch.Tensor:
+    """(N, H, W, 3) uint8 wrist-camera images of a (batched) task observation."""
+    return obs["sensor_data"][WRIST_CAMERA_UID]["rgb"]
 
 
 def camera_intrinsics(size: int = WRIST_CAMERA_SIZE, fov: float = WRIST_CAMERA_FOV) -> np.ndarray:
@@ -113,9 +122,12 @@ class UR5eVisualServoEnv(BaseEnv):
     AMBIENT = 0.35
     DIRECTIONAL = 0.9
 
-    def __init__(self, *args, robot_uids="ur5e_wrist_cam", num_distractors: int = 4, same_colour_prob: float = 0.0,
-                 reconfiguration_freq=None, num_envs: int = 1, obs_mode: str = "rgb",
+    def __init__(self, *args, robot_uids="ur5e_wrist_cam", variant: str = "default", num_distractors: int = 4,
+                 same_colour_prob: float = 0.0, reconfiguration_freq=None, num_envs: int = 1, obs_mode: str = "rgb",
                  control_mode: str = "pd_tool_vel", **kwargs):
+        if variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+        self.variant = variant
         if num_distractors < 0:
             raise ValueError(f"num_distractors must be >= 0, got {num_distractors}")
         if not 0.0 <= same_colour_prob <= 1.0:

@@ -10,7 +10,6 @@ from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
 from tasks import ENV_ID
 from tasks.ur5e import CAMERA_OPTICAL_LINK, HOME_QPOS, UR5eWristCam
-from tasks.vector import make_vec_env
 from tasks.visual_servo import TEMPLATE_SIZE, UR5eVisualServoEnv
 
 DH_D = [0.1625, 0, 0, 0.1333, 0.0997, 0.0996]
@@ -225,26 +224,3 @@ def test_gymnasium_env_checker_passes():
         check_env(single, skip_render_check=True, skip_close_check=True)
     finally:
         single.close()
-
-
-def test_two_cpu_envs_in_worker_processes():
-    env = make_vec_env(2)
-    try:
-        obs, _ = env.reset(seed=[21, 22])
-        assert obs["sensor_data"]["wrist"]["rgb"].shape == (2, 256, 256, 3)
-        assert not torch.equal(obs["extra"]["template"][0], obs["extra"]["template"][1])
-        for _ in range(3):
-            obs, reward, terminated, truncated, info = env.step(torch.clamp(3 * obs["extra"]["true_error"], -1, 1))
-        assert reward.shape == (2,) and terminated.shape == (2,)
-        single = gym.make(ENV_ID)
-        try:
-            ref, _ = single.reset(seed=22)
-            for _ in range(3):
-                ref, *_ = single.step(torch.clamp(3 * ref["extra"]["true_error"], -1, 1))
-        finally:
-            single.close()
-        assert torch.allclose(obs["extra"]["camera_pose"][1], ref["extra"]["camera_pose"][0], atol=1e-6)
-        reset_obs, _ = env.reset(seed=[23], options={"env_idx": [1]})
-        assert torch.equal(reset_obs["extra"]["camera_pose"][0], obs["extra"]["camera_pose"][0])
-    finally:
-        env.close()

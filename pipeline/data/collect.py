@@ -1,100 +1,85 @@
-"""Recording expert demonstrations: whole episodes rolled out in workers, written in seed order.
+"""Recording expert demonstrations: seeded episodes on the (possibly parallel) servo env.
 
-An episode (``record_expert_episode``) runs the task wrapped by the matcher state wrapper, asks the
-mink expert for the clean action, executes it with optional DART noise, and keeps per frame the
-wrist image, s(t), the privileged truth, the clean action and what the step returned. With
-``num_workers > 1`` each worker process owns one simulator, matcher and expert (ManiSkill's CPU
-sim holds one scene per process); episodes come back in seed order, so a dataset depends only on
-the seeds, not on the number of workers. The parent process alone writes the dataset.
+An episode runs the servo env (task + matcher state, ``pipeline.servo_env``), asks the mink
+expert for the clean action, executes it with optional DART noise, and keeps per frame the wrist
+image, s(t), the privileged truth, the clean action and what the step returned. With
+``num_envs > 1`` the env runs that many worker processes (one simulator and matcher each);
+episodes are yielded in seed order and each depends only on its seed, so a dataset depends only
+on the seeds, not on the number of envs. The caller alone writes the dataset.
 """
 
-import multiprocessing as mp
-import signal
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Iterator, Literal
 
 import numpy as np
 import torch
 
 from pipeline.data.schema import environment_state_from_obs, wrist_image_from_obs
 from pipeline.expert import MinkExpert, inject_noise
-from pipeline.evaluation import make_servo_env
-from pipeline.perception.servo_state import ServoStateWrapper
+from pipeline.perception import DEFAULT_MATCHER, MatcherName
+from pipeline.rollout import Episode, Step, run_episodes
+from pipeline.servo_env import make_servo_env
+from tasks import Variant
 
 
 @dataclass(frozen=True)
 class CollectConfig:
-    matcher: str = "cnn_mobilenet_v2"
+    """What defines a recorded frame (checked again on ``--resume``)."""
+
+    matcher: MatcherName = DEFAULT_MATCHER
+    """Matcher that produces ``observation.state``."""
+    variant: Variant = "default"
+    """Task variant (``tasks.VARIANTS``)."""
     noise: float = 0.0
-    """DART noise std on the executed action (normalised units); the clean action is recorded."""
+    """DART noise std on the executed action (normalised action units, 1 = max speed); the clean
+    expert action is what is recorded."""
     num_distractors: int = 4
-    control_mode: str = "pd_tool_vel"
-    torch_threads: int = 1
+    """Distractor objects per scene."""
+    control_mode: Literal["pd_tool_vel", "pd_tool_vel_z"] = "pd_tool_vel"
+    """``pd_tool_vel`` (v_x, v_y) or ``pd_tool_vel_z`` (v_x, v_y, v_z)."""
 
 
-@dataclass
-class RecordedEpisode:
-    seed: int
-    frames: list[dict] = field(default_factory=list)
-    success: bool = False
-    final_px_error: float = float("nan")
-    steps_to_threshold: int | None = None
+class DartExpert:
+    """The mink expert as a batched policy: returns the executed (noisy) action and keeps the clean
+    one in ``clean`` for the dataset. Each env's noise comes from a generator seeded by its episode's
+    seed, so an episode's noise depends only on its seed."""
+
+    def __init__(self, expert: MinkExpert, noise: float, num_envs: int):
+        self.expert, self.noise = expert, noise
+        self.rngs = [np.random.default_rng(0) for _ in range(num_envs)]
+        self.clean = None
+
+    def reset(self, env_indices: list[int], seeds: list[int]) -> None:
+        for i, seed in zip(env_indices, seeds):
+            self.rngs[i] = np.random.default_rng(seed)
+
+    def __call__(self, obs: dict) -> torch.Tensor:
+        self.clean = self.expert(obs)
+        executed = [inject_noise(self.clean[i:i + 1], self.noise, rng) for i, rng in enumerate(self.rngs)]
+        return torch.as_tensor(np.concatenate(executed))
 
 
-def make_demo_env(config: CollectConfig) -> ServoStateWrapper:
-    return make_servo_env(config.matcher, config.num_distractors, control_mode=config.control_mode)
+def make_demo_env(config: CollectConfig, num_envs: int = 1):
+    return make_servo_env(config.matcher, variant=config.variant, num_envs=num_envs,
+                          num_distractors=config.num_distractors, control_mode=config.control_mode)
 
 
-def record_expert_episode(env: ServoStateWrapper, expert: MinkExpert, seed: int, noise: float) -> RecordedEpisode:
-    """One seeded expert episode; the executed action's noise is drawn from a generator seeded by ``seed``."""
-    rng = np.random.default_rng(seed)
-    obs, _ = env.reset(seed=seed)
-    episode = RecordedEpisode(seed=seed)
-    info = {}
-    while True:
-        clean = expert(obs)
-        executed = inject_noise(clean, noise, rng)
-        next_obs, reward, terminated, truncated, info = env.step(torch.as_tensor(executed))
-        done, trunc = bool(terminated[0]) or bool(truncated[0]), bool(truncated[0]) and not bool(terminated[0])
-        episode.frames.append(dict(
-            image=wrist_image_from_obs(obs), state=obs["state"][0].cpu().numpy(),
-            environment_state=environment_state_from_obs(obs), action=clean[0],
-            reward=float(reward[0]), done=done, truncated=trunc, success=bool(info["success"][0]),
-        ))
-        if episode.steps_to_threshold is None and bool(info["within_threshold"][0]):
-            episode.steps_to_threshold = len(episode.frames)
-        obs = next_obs
-        if done:
-            break
-    episode.success = bool(info["success"][0])
-    episode.final_px_error = float(info["px_error"][0])
-    return episode
+def _keep_frame(policy: DartExpert):
+    def on_step(step: Step) -> None:
+        i = step.env_index
+        step.episode.frames.append(dict(
+            image=wrist_image_from_obs(step.obs, i), state=step.obs["state"][i].cpu().numpy(),
+            environment_state=environment_state_from_obs(step.obs, i), action=policy.clean[i],
+            reward=step.reward, done=step.done, truncated=step.truncated and not step.terminated,
+            success=bool(step.info["success"][i])))
+    return on_step
 
 
-_worker: dict = {}
-
-
-def _init_worker(config: CollectConfig, in_subprocess: bool = False):
-    if in_subprocess:  # Ctrl-C reaches the whole process group: the parent alone decides to stop
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-    torch.set_num_threads(config.torch_threads)
-    _worker["env"] = make_demo_env(config)
-    _worker["expert"] = MinkExpert.from_env(_worker["env"])
-    _worker["noise"] = config.noise
-
-
-def _worker_episode(seed: int) -> RecordedEpisode:
-    return record_expert_episode(_worker["env"], _worker["expert"], seed, _worker["noise"])
-
-
-def expert_episodes(seeds: list[int], config: CollectConfig, num_workers: int = 1):
-    """Yield ``RecordedEpisode`` for each seed, in order, computed by ``num_workers`` processes."""
-    if num_workers <= 1:
-        _init_worker(config)
-        try:
-            for seed in seeds:
-                yield _worker_episode(seed)
-        finally:
-            _worker["env"].close()
-        return
-    with mp.get_context("spawn").Pool(num_workers, initializer=_init_worker, initargs=(config, True)) as pool:
-        yield from pool.imap(_worker_episode, seeds)
+def expert_episodes(seeds: list[int], config: CollectConfig, num_envs: int = 1) -> Iterator[Episode]:
+    """Yield one recorded ``Episode`` per seed (``frames``: the dataset rows), in seed order."""
+    env = make_demo_env(config, num_envs)
+    try:
+        policy = DartExpert(MinkExpert.from_env(env), config.noise, num_envs)
+        yield from run_episodes(env, policy, seeds, on_step=_keep_frame(policy))
+    finally:
+        env.close()

@@ -14,6 +14,7 @@ axis) divided by ``UR5eWristCam.MAX_SPEED`` (0.05 m/s), in [-1, 1].
 import numpy as np
 
 from tasks.ur5e import WRIST_CAMERA_SIZE
+from tasks.visual_servo import wrist_rgb
 
 FPS = 10
 """Control rate of UR5eVisualServo-v1 (Hz); one frame per control step."""
@@ -82,4 +83,4 @@ def environment_state_from_obs(obs: dict, env_index: int = 0) -> np.ndarray:
 
 def wrist_image_from_obs(obs: dict, env_index: int = 0) -> np.ndarray:
     """(H, W, 3) uint8 wrist-camera image of one env."""
-    return _row(obs["sensor_data"]["wrist"]["rgb"], env_index).astype(np.uint8)
+    return _row(wrist_rgb(obs), env_index).astype(np.uint8)

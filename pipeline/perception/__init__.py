@@ -6,6 +6,8 @@ batched ``match_batch(images, templates) -> (B, 3)`` tensor; see ``base`` for th
 method) or a baseline ``sift``, ``orb``, ``pixel_ncc``.
 """
 
+from typing import Literal
+
 from pipeline.perception.backbones import BACKBONES
 from pipeline.perception.base import TemplateMatcher
 from pipeline.perception.classical import KeypointMatcher, PixelNCCMatcher
@@ -13,6 +15,8 @@ from pipeline.perception.deep_ncc import DeepNCCMatcher
 
 DEFAULT_MATCHER = "cnn_mobilenet_v2"
 MATCHER_NAMES = ("sift", "orb", "pixel_ncc", *(f"cnn_{b}" for b in BACKBONES))
+MatcherName = Literal[MATCHER_NAMES]
+"""A matcher name, as a type (command lines list the choices)."""
 
 
 def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
@@ -26,5 +30,5 @@ def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
     raise ValueError(f"unknown matcher {name!r}; choose from {MATCHER_NAMES}")
 
 
-__all__ = ["DEFAULT_MATCHER", "MATCHER_NAMES", "DeepNCCMatcher", "KeypointMatcher", "PixelNCCMatcher",
+__all__ = ["DEFAULT_MATCHER", "MATCHER_NAMES", "MatcherName", "DeepNCCMatcher", "KeypointMatcher", "PixelNCCMatcher",
            "TemplateMatcher", "make_matcher"]

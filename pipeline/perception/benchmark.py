@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 import tasks
 from pipeline.perception import DeepNCCMatcher, TemplateMatcher
+from pipeline.rollout import run_episode
 
 MAX_RANDOM_STEPS = 10
 WILSON_Z = 1.96
@@ -87,12 +88,17 @@ def render_frames(n_scenes: int, num_distractors: int, first_seed: int = 0,
 
 def _render_one(env, seed: int):
     rng = np.random.default_rng(seed)
-    obs, _ = env.reset(seed=seed)
     action = torch.as_tensor(rng.uniform(-1, 1, (1, 2)), dtype=torch.float32)
-    for _ in range(rng.integers(0, MAX_RANDOM_STEPS + 1)):
-        obs, _, terminated, truncated, _ = env.step(action)
-        if (terminated | truncated).any():
+    num_steps = int(rng.integers(0, MAX_RANDOM_STEPS + 1))
+    if num_steps == 0:
+        obs, _ = env.reset(seed=seed)
+    else:
+        ended = []
+        episode = run_episode(env, lambda obs: action, seed, max_steps=num_steps, keep_final_obs=True,
+                              on_step=lambda step: ended.append(step.done))
+        if ended[-1]:
             return None
+        obs = episode.final_obs
     segmentation = obs["sensor_data"]["wrist"]["segmentation"][0, ..., 0].cpu().numpy().copy()
     object_ids = [int(obj.per_scene_id[0]) for obj in env.unwrapped.objects]
     if not np.isin(object_ids, segmentation).all():

@@ -4,6 +4,8 @@
   warm start, checkpoints, ``act``).
 - ``buffer``: ``ReplayBuffer`` (fixed capacity) and ``MixedSampler`` (demo + online per batch).
 - ``demos``: ``demo_buffer`` builds the demo buffer from a LeRobot v3 dataset.
+- ``train``: the training loop of ``scripts/train_sac.py`` (``TrainConfig``, ``WarmStartConfig``), on
+  ``pipeline.rollout.run_episodes`` like collection and evaluation.
 
 Intended call sequence (BC warm start + SAC; the training script owns the environment)::
 
@@ -28,8 +30,8 @@ Intended call sequence (BC warm start + SAC; the training script owns the enviro
 
 ``next_obs`` must be the real final state of an episode (before any reset). Demos recorded with
 DART noise (``collect_demos.py --noise``) matter: with noise-free demos the pretrained critic's
-action-gradient is spurious and the first online updates can wreck the actor (``docs/rl_decision.md``;
-``SACConfig.bc_weight`` / ``actor_warmup_updates`` soften it). SAC from scratch
+action-gradient is spurious and the first online updates can wreck the actor (docs/design.md, "Agent";
+``SACConfig.bc_weight`` - the warm start's TD3+BC term - and ``actor_warmup_updates`` soften it). SAC from scratch
 samples ``online`` directly (``agent.update(online)``); BC only stops after ``pretrain_actor``.
 For ``--resume``, save ``agent.state_dict()`` together with ``online.state_dict()``.
 """

@@ -15,8 +15,8 @@ Warm start (``pretrain_actor``, ``pretrain_critic``):
 - Critic: TD regression on demo transitions with the BC actor frozen, so the first online
   actor updates follow a critic that already values the demonstrated behaviour.
 - Fine-tuning: ``update(sampler)`` with a ``MixedSampler`` (demo and online transitions in every
-  batch). Two optional guards against the early collapse that deterministic (noise-free) demos
-  cause (``docs/rl_decision.md``): ``bc_weight > 0`` adds a TD3+BC-style BC term on the batch's demo
+  batch). Two guards against the early collapse of the BC actor (docs/design.md, "Agent" and
+  "Fine-tuning stability"): ``bc_weight > 0`` adds a TD3+BC-style BC term on the batch's demo
   samples, and ``actor_warmup_updates`` trains the critics alone on the first online data.
 
 All randomness after construction (action noise, batch indices) comes from ``self.generator``,
@@ -41,22 +41,39 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 @dataclass
 class SACConfig:
-    obs_dim: int = 5  # (e_x, e_y, gamma, a(t-1))
+    obs_dim: int = 5
+    """State size, (e_x, e_y, gamma, a(t-1)); the training loop sets it from the env."""
     action_dim: int = 2
+    """Action size (v_x, v_y[, v_z]); the training loop sets it from the env."""
     hidden_dim: int = 256
+    """Width of the two hidden layers of actor and critics."""
     gamma: float = 0.99
-    tau: float = 0.005  # Polyak rate of the target critics
-    lr: float = 3e-4  # actor, critics and temperature
+    """Discount per control step (10 Hz)."""
+    tau: float = 0.005
+    """Polyak rate of the target critics (per critic update)."""
+    lr: float = 3e-4
+    """Adam learning rate of actor, critics and temperature."""
     batch_size: int = 256
-    utd_ratio: int = 4  # critic updates per ``update`` call (one actor/temperature update)
+    """Transitions per batch."""
+    utd_ratio: int = 4
+    """Critic updates per ``update`` call (one actor and temperature update each)."""
     init_alpha: float = 0.05
+    """Initial temperature."""
     autotune_alpha: bool = True
-    target_entropy: float | None = None  # None: -action_dim
-    bc_weight: float = 2.5  # TD3+BC-style BC term on demo samples during fine-tuning (0: off)
-    actor_warmup_updates: int = 200  # first ``update`` calls train the critics only
-    bc_steps: int = 2000  # actor pretraining steps
+    """Learn the temperature toward the target entropy."""
+    target_entropy: float | None = None
+    """Target policy entropy (nats); None: -action_dim."""
+    bc_weight: float = 0.0
+    """TD3+BC term on the demo samples of a batch (0: plain SAC); the warm start sets it
+    (``WarmStartConfig.td3_bc_weight`` in rl/train.py)."""
+    actor_warmup_updates: int = 200
+    """The first ``update`` calls train the critics only."""
+    bc_steps: int = 2000
+    """Actor pretraining (BC) steps of the warm start."""
     critic_pretrain_steps: int = 3000
+    """Critic pretraining steps of the warm start (on demo transitions)."""
     seed: int = 0
+    """Network initialisation and sampling seed; the training loop sets it from --seed."""
 
 
 class Sampler(Protocol):

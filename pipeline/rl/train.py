@@ -28,10 +28,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from pipeline.evaluation import EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate, make_servo_env
+from pipeline.evaluation import EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate
+from pipeline.perception import DEFAULT_MATCHER, MatcherName
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
 from pipeline.rl.sac import SACAgent, SACConfig
+from pipeline.rollout import Episode, Step, run_episodes
+from pipeline.servo_env import make_servo_env
 from pipeline.viz import save_training_plots
+from tasks import Variant
 
 CHECKPOINT = "checkpoint.pt"
 EPISODE_LOG = "train_episodes.csv"
@@ -39,24 +43,59 @@ EVAL_LOG = "eval.csv"
 
 
 @dataclass
-class TrainConfig:
-    out: Path
-    bc_warmstart: bool = False
-    demos: Path | None = None
-    online_episodes: int = 100
-    seed: int = 0
-    matcher: str = "cnn_mobilenet_v2"
-    num_distractors: int = 4
+class WarmStartConfig:
+    """What ``bc_warmstart`` adds to SAC (the pretraining step counts are ``SACConfig.bc_steps`` and
+    ``SACConfig.critic_pretrain_steps``)."""
+
+    td3_bc_weight: float = 2.5
+    """Weight of the TD3+BC term (Fujimoto & Gu 2021) on the demo samples of each fine-tuning batch,
+    with the Q term divided by mean|Q| (becomes ``SACConfig.bc_weight``; 0: plain SAC actor loss).
+    Without it the BC actor was wrecked within one online episode (docs/design.md)."""
     demo_fraction: float = 0.5
+    """Share of demo transitions in every fine-tuning batch (RLPD: 0.5)."""
+
+
+@dataclass
+class TrainConfig:
+    out: Path | None = None
+    """Run directory: checkpoint.pt, agent.pt, agent_bc.pt, config.json, CSV logs, plots
+    (None: runs/<warm|scratch>_seed<seed>)."""
+    bc_warmstart: bool = False
+    """Pretrain actor (BC) and critic on ``demos`` first, then mix demos into every batch."""
+    demos: Path | None = Path("datasets/ur5e_servo_demos")
+    """LeRobot dataset from collect_demos.py (read with ``bc_warmstart`` only)."""
+    online_episodes: int = 100
+    """Online training episodes (training episode i uses seed TRAIN_SEED_OFFSET + i)."""
+    seed: int = 0
+    """Seed of the networks and of all sampling."""
+    matcher: MatcherName = DEFAULT_MATCHER
+    """Matcher producing the state s(t)."""
+    variant: Variant = "default"
+    """Task variant (``tasks.VARIANTS``)."""
+    num_distractors: int = 4
+    """Distractor objects per scene."""
+    num_envs: int = 1
+    """Parallel training envs (CPU: worker processes). With N > 1 each env step of every env is
+    followed by one ``update``, as with one env; ``resume`` restarts the episodes that were
+    running, so only N = 1 resumes to a log identical to an uninterrupted run."""
     learning_starts: int = 1000
     """From scratch only: random-action env steps before the first update."""
     eval_every: int = 20
+    """Online episodes between held-out evaluations."""
     eval_episodes: int = 20
+    """Held-out episodes per periodic evaluation."""
     final_eval_episodes: int = 100
+    """Held-out episodes of the final evaluation."""
     buffer_capacity: int = 200_000
+    """Online replay buffer size (transitions)."""
     max_episode_steps: int | None = None
     """Horizon override (None: the task's 200 steps); small values keep smoke tests fast."""
+    warmstart: WarmStartConfig = field(default_factory=WarmStartConfig)
     sac: SACConfig = field(default_factory=SACConfig)
+
+    def __post_init__(self):
+        if self.out is None:
+            self.out = Path("runs") / f"{'warm' if self.bc_warmstart else 'scratch'}_seed{self.seed}"
 
 
 def _save(cfg: TrainConfig, agent: SACAgent, online: ReplayBuffer, logs: dict, generator: torch.Generator):
@@ -81,10 +120,12 @@ def train(cfg: TrainConfig) -> dict:
     cfg.out.mkdir(parents=True, exist_ok=True)
     checkpoint = cfg.out / CHECKPOINT
     horizon = {} if cfg.max_episode_steps is None else {"max_episode_steps": cfg.max_episode_steps}
-    env = make_servo_env(cfg.matcher, cfg.num_distractors, **horizon)
-    sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed,
-                           "action_dim": env.unwrapped.single_action_space.shape[0]})
-    sac_cfg.obs_dim = 3 + sac_cfg.action_dim
+    env_kwargs = dict(variant=cfg.variant, num_distractors=cfg.num_distractors, **horizon)
+    env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
+    eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
+    sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed, "obs_dim": env.single_state_space.shape[0],
+                           "action_dim": env.unwrapped.single_action_space.shape[0],
+                           **({"bc_weight": cfg.warmstart.td3_bc_weight} if cfg.bc_warmstart else {})})
     if checkpoint.exists():
         state = torch.load(checkpoint, weights_only=False)
         agent = SACAgent.from_state_dict(state["agent"])
@@ -108,24 +149,26 @@ def train(cfg: TrainConfig) -> dict:
             logs["warmstart"] = dict(demo_transitions=len(demos), bc_loss=bc_loss, critic_loss=critic_loss,
                                      seconds=round(time.perf_counter() - t0, 1))
             agent.save(cfg.out / "agent_bc.pt")  # the BC-only baseline
-        sampler = MixedSampler(demos, online, cfg.demo_fraction)
+        sampler = MixedSampler(demos, online, cfg.warmstart.demo_fraction)
     (cfg.out / "config.json").write_text(json.dumps(asdict(cfg), default=str, indent=2))
 
     if not logs["evals"]:
-        logs["evals"].append(_eval_row(env, agent, 0, cfg.eval_episodes))
+        logs["evals"].append(_eval_row(eval_env, agent, 0, cfg.eval_episodes))
         _save(cfg, agent, online, logs, generator)
     start_episode = len(logs["episodes"])
     progress = tqdm(total=cfg.online_episodes, initial=start_episode, unit="episode", desc="online")
+    collector = _OnlineCollector(agent, online, sampler, cfg, logs, generator, env.unwrapped.num_envs)
+    seeds = [TRAIN_SEED_OFFSET + i for i in range(start_episode, cfg.online_episodes)]
     interrupted = False
     try:
-        for episode in range(start_episode, cfg.online_episodes):
-            logs["episodes"].append(_train_episode(env, agent, online, sampler, cfg, logs, generator, episode))
-            last = logs["episodes"][-1]
+        for episode in run_episodes(env, collector, seeds, on_step=collector.on_step):
+            logs["episodes"].append(collector.log_row(episode))
+            last, done = logs["episodes"][-1], len(logs["episodes"])
             progress.update(1)
             progress.set_postfix(ret=f"{last['return']:.0f}", success=last["success"],
                                  eval=f"{logs['evals'][-1]['success_rate']:.2f}")
-            if (episode + 1) % cfg.eval_every == 0 or episode + 1 == cfg.online_episodes:
-                logs["evals"].append(_eval_row(env, agent, episode + 1, cfg.eval_episodes))
+            if done % cfg.eval_every == 0 or done == cfg.online_episodes:
+                logs["evals"].append(_eval_row(eval_env, agent, done, cfg.eval_episodes))
             _save(cfg, agent, online, logs, generator)
     except KeyboardInterrupt:
         interrupted = True
@@ -134,37 +177,57 @@ def train(cfg: TrainConfig) -> dict:
     result = dict(online_episodes=len(logs["episodes"]), env_steps=logs["env_steps"], interrupted=interrupted,
                   warmstart=logs["warmstart"], out=str(cfg.out))
     if not interrupted:
-        final, _ = evaluate(env, agent_policy(agent), cfg.final_eval_episodes, EVAL_SEED_OFFSET, desc="final eval")
+        final, _ = evaluate(eval_env, agent_policy(agent), cfg.final_eval_episodes, EVAL_SEED_OFFSET,
+                            desc="final eval")
         result |= {f"eval_{k}": v for k, v in final.items()}
         (cfg.out / "final_eval.json").write_text(json.dumps(result, indent=2))
     env.close()
+    if eval_env is not env:
+        eval_env.close()
     return result
 
 
-def _train_episode(env, agent: SACAgent, online: ReplayBuffer, sampler, cfg: TrainConfig, logs: dict,
-                   generator: torch.Generator, episode: int) -> dict:
-    """One online episode with updates after every step; returns its log row."""
-    obs, _ = env.reset(seed=TRAIN_SEED_OFFSET + episode)
-    state = obs["state"]
-    total, length, losses, t0 = 0.0, 0, [], time.perf_counter()
-    from_scratch = not cfg.bc_warmstart
-    while True:
-        if from_scratch and logs["env_steps"] < cfg.learning_starts:
-            action = torch.rand(1, agent.cfg.action_dim, generator=generator) * 2 - 1
-        else:
-            action = torch.as_tensor(agent.act(state), dtype=torch.float32)
-        obs, reward, terminated, truncated, info = env.step(action)
-        online.add_batch(state, action, reward, obs["state"], terminated.float())
-        logs["env_steps"] += 1
-        total += float(reward[0])
-        length += 1
-        if not from_scratch or logs["env_steps"] >= cfg.learning_starts:
-            losses.append(agent.update(sampler))
-        state = obs["state"]
-        if bool(terminated[0]) or bool(truncated[0]):
-            break
-    mean = lambda key: float(np.mean([l[key] for l in losses if key in l])) if any(key in l for l in losses) else None
-    return dict(episode=episode + 1, env_steps=logs["env_steps"], **{"return": total}, length=length,
-                success=bool(info["success"][0]), final_px_error=float(info["px_error"][0]),
-                alpha=agent.alpha, alpha_loss=mean("alpha_loss"), critic_loss=mean("critic_loss"),
-                actor_loss=mean("actor_loss"), seconds=round(time.perf_counter() - t0, 2))
+class _OnlineCollector:
+    """The exploration policy of the online episodes and the per-step learner (``on_step``): every
+    env step adds its transition to the online buffer and, once learning has started, makes one
+    ``agent.update``. From scratch, the first ``learning_starts`` steps take uniform random actions."""
+
+    def __init__(self, agent: SACAgent, online: ReplayBuffer, sampler, cfg: TrainConfig, logs: dict,
+                 generator: torch.Generator, num_envs: int):
+        self.agent, self.online, self.sampler, self.cfg, self.logs = agent, online, sampler, cfg, logs
+        self.generator, self.num_envs = generator, num_envs
+        self.from_scratch = not cfg.bc_warmstart
+        self.losses: dict[int, list[dict]] = {}
+        self.started: dict[int, float] = {}
+
+    def _learning(self) -> bool:
+        return not self.from_scratch or self.logs["env_steps"] >= self.cfg.learning_starts
+
+    def reset(self, env_indices: list[int], seeds: list[int]) -> None:
+        for seed in seeds:
+            self.losses[seed], self.started[seed] = [], time.perf_counter()
+
+    def __call__(self, obs: dict) -> torch.Tensor:
+        if not self._learning():
+            return torch.rand(self.num_envs, self.agent.cfg.action_dim, generator=self.generator) * 2 - 1
+        return torch.as_tensor(self.agent.act(obs["state"]), dtype=torch.float32)
+
+    def on_step(self, step: Step) -> None:
+        i = slice(step.env_index, step.env_index + 1)
+        self.online.add_batch(step.obs["state"][i], step.action[i], torch.tensor([step.reward]),
+                              step.next_obs["state"][i], torch.tensor([float(step.terminated)]))
+        self.logs["env_steps"] += 1
+        if self._learning():
+            self.losses[step.episode.seed].append(self.agent.update(self.sampler))
+
+    def log_row(self, episode: Episode) -> dict:
+        losses = self.losses.pop(episode.seed)
+        seconds = time.perf_counter() - self.started.pop(episode.seed)
+
+        def mean(key):
+            values = [entry[key] for entry in losses if key in entry]
+            return float(np.mean(values)) if values else None
+        return dict(episode=episode.seed - TRAIN_SEED_OFFSET + 1, env_steps=self.logs["env_steps"],
+                    **{"return": episode.episode_return}, length=episode.length, success=episode.success,
+                    final_px_error=episode.final_px_error, alpha=self.agent.alpha, alpha_loss=mean("alpha_loss"),
+                    critic_loss=mean("critic_loss"), actor_loss=mean("actor_loss"), seconds=round(seconds, 2))

@@ -1,0 +1,68 @@
+"""pipeline.servo_env and pipeline.rollout: parallel CPU envs in worker processes give the same
+episodes as one env, and the one episode loop keeps its bookkeeping right."""
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.rollout import proportional_policy, run_episode, run_episodes, summarize
+from pipeline.servo_env import CPUProcessVectorEnv, make_servo_env
+
+SEEDS = [21, 22, 23]
+
+
+@pytest.fixture(scope="module")
+def single():
+    env = make_servo_env()
+    yield env
+    env.close()
+
+
+def test_two_workers_reproduce_one_env_episode_for_episode(single):
+    policy = proportional_policy(10.0, error_key="matcher")
+    reference = [run_episode(single, policy, seed, keep_final_obs=True) for seed in SEEDS]
+    env = make_servo_env(num_envs=2)
+    try:
+        assert isinstance(env, CPUProcessVectorEnv) and env.control_freq == single.unwrapped.control_freq
+        parallel = list(run_episodes(env, policy, SEEDS, keep_final_obs=True))
+    finally:
+        env.close()
+    assert [e.seed for e in parallel] == SEEDS  # seed order, although the envs finish in any order
+    for ref, par in zip(reference, parallel):
+        assert ref.metrics() == par.metrics()
+        np.testing.assert_array_equal(ref.final_obs["state"].numpy(), par.final_obs["state"].numpy())
+        np.testing.assert_array_equal(ref.final_obs["sensor_data"]["wrist"]["rgb"].numpy(),
+                                      par.final_obs["sensor_data"]["wrist"]["rgb"].numpy())
+
+
+def test_episode_bookkeeping_and_hooks(single):
+    calls = []
+
+    class Recorder:
+        def reset(self, env_indices, seeds):
+            calls.append(("reset", list(env_indices), list(seeds)))
+
+        def __call__(self, obs):
+            return torch.zeros(1, 2)  # stand still: never reaches the threshold
+
+    steps = []
+    episode = run_episode(single, Recorder(), 5, max_steps=4, record=True, on_step=steps.append)
+    assert calls == [("reset", [0], [5])]
+    assert episode.length == len(steps) == 4 and episode.steps_to_threshold is None
+    assert [s.episode for s in steps] == [episode] * 4 and not any(s.done for s in steps)
+    assert episode.episode_return == sum(s.reward for s in steps) == -4.0
+    assert len(episode.images) == len(episode.true_px) == len(episode.matched_px) == 5  # reset + 4 steps
+    assert episode.template.shape == (32, 32, 3)
+    ibvs = run_episode(single, proportional_policy(10.0, error_key="true"), 5)
+    assert ibvs.success and ibvs.steps_to_threshold is not None and ibvs.final_px_error < 12.8
+    summary = summarize([episode, ibvs])
+    assert summary["success_rate"] == 0.5 and summary["median_steps_to_threshold"] == ibvs.steps_to_threshold
+
+
+def test_factory_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="num_envs"):
+        make_servo_env(num_envs=0)
+    with pytest.raises(ValueError, match="sim_backend"):
+        make_servo_env(sim_backend="mujoco")
+    with pytest.raises(ValueError, match="variant"):
+        make_servo_env(variant="photoreal")
