@@ -72,7 +72,7 @@ def test_existing_dataset_is_refused_without_a_flag(dataset):
     with pytest.raises(SystemExit, match="--resume"):
         collect_demos.main(["--episodes", "1", "--root", str(root)])
     with pytest.raises(SystemExit, match="observation.state|action"):
-        collect_demos.main(["--episodes", "1", "--root", str(root), "--resume", "--with-vz"])
+        collect_demos.main(["--episodes", "1", "--root", str(root), "--resume", "--control-mode", "pd_tool_vel_z"])
     assert tree_digest(root) == before
 
 

@@ -6,7 +6,7 @@ The loop, top to bottom (``train``):
    ``<out>/checkpoint.pt`` on ``resume``;
 2. warm start (``bc_warmstart``, new runs only): BC actor pretraining on the expert's clean
    action labels, critic pretraining on the executed demo transitions; online batches then mix demo and online transitions
-   (``demo_fraction``, RLPD 50/50). From scratch: ``learning_starts`` random-action steps
+   (``WarmStartConfig.demo_fraction``, RLPD 50/50). From scratch: ``learning_starts`` random-action steps
    before the first update, and batches from the online buffer alone;
 3. online episodes with stochastic actions; ``agent.update`` after every env step
    (``utd_ratio`` critic updates each); training episode i uses seed ``TRAIN_SEED_OFFSET + i``;
