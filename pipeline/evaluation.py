@@ -10,6 +10,7 @@ Held-out seeds start at ``EVAL_SEED_OFFSET`` so they never overlap demo (0, 1, .
 seeds (``TRAIN_SEED_OFFSET`` + ...).
 """
 
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -58,6 +59,30 @@ def evaluate(env, policy: Policy, num_episodes: int, seed_offset: int = EVAL_SEE
     episodes = list(tqdm(run_episodes(env, policy, seeds, record={seed_offset} if record_first else False),
                          total=num_episodes, desc=desc,
                          unit="episode", leave=False, disable=desc is None))
+    return summarize(episodes), episodes
+
+
+def controller_factory(name: str, checkpoint: Path | None = None, ibvs_gain: float = 10.0):
+    """``env -> Policy`` for ``make_controller``, picklable, for Ray workers that build their own env."""
+    return partial(_controller_on, name, checkpoint, ibvs_gain)
+
+
+def _controller_on(name: str, checkpoint: Path | None, ibvs_gain: float, env) -> Policy:
+    return make_controller(name, env, checkpoint=checkpoint, ibvs_gain=ibvs_gain)
+
+
+def evaluate_on_ray(make_env, make_policy, num_episodes: int, num_workers: int,
+                    seed_offset: int = EVAL_SEED_OFFSET, desc: str | None = None,
+                    record_first: bool = False) -> tuple[dict, list[Episode]]:
+    """``evaluate`` with the episodes spread over ``num_workers`` Ray actors (``pipeline.distributed``;
+    ``connect`` first). The same seeds give the same episodes as ``evaluate``, except for the
+    ``random`` controller, whose stream of random actions is per worker."""
+    from pipeline.distributed import ray_episodes
+
+    seeds = [seed_offset + i for i in range(num_episodes)]
+    episodes = list(tqdm(ray_episodes(seeds, make_env, make_policy, num_workers=num_workers,
+                                      record_seeds=frozenset([seed_offset]) if record_first else frozenset()),
+                         total=num_episodes, desc=desc, unit="episode", leave=False, disable=desc is None))
     return summarize(episodes), episodes
 
 

@@ -27,6 +27,7 @@ from tqdm import tqdm  # noqa: E402
 
 from pipeline.data import DemoWriter, SchemaMismatchError  # noqa: E402
 from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
+from pipeline.distributed import WorkerDied, with_ray_default  # noqa: E402
 
 DEFAULT_NAME = "ur5e_servo_demos"
 
@@ -42,7 +43,10 @@ class CollectArgs:
     seed: int = 0
     """Seed of the first episode; episode i uses seed + i (after the existing ones with --resume)."""
     num_envs: int = 1
-    """Parallel simulator processes (each with its own matcher)."""
+    """Parallel simulator processes (each with its own matcher), or Ray workers with --ray."""
+    ray: str | None = None
+    """Run the episodes on Ray: ``--ray`` alone starts a local instance, ``--ray auto`` or
+    ``--ray HOST:PORT`` joins a cluster (``pip install -e '.[ray]'``)."""
     resume: bool = False
     """Append to an existing dataset of the same schema."""
     overwrite: bool = False
@@ -53,7 +57,7 @@ class CollectArgs:
 
 
 def parse_args(argv=None) -> CollectArgs:
-    args = tyro.cli(CollectArgs, args=argv, description=__doc__)
+    args = tyro.cli(CollectArgs, args=with_ray_default(sys.argv[1:] if argv is None else argv), description=__doc__)
     problems = [message for failed, message in (
         (args.episodes < 1, "--episodes must be >= 1"),
         (args.num_envs < 1, "--num-envs must be >= 1"),
@@ -74,12 +78,13 @@ def main(argv=None) -> dict:
                             resume=args.resume, overwrite=args.overwrite)
     except (FileExistsError, SchemaMismatchError, ValueError) as error:
         sys.exit(f"collect_demos: {error}")
-    episodes, start = [], time.perf_counter()
+    episodes, start, failure = [], time.perf_counter(), None
     with writer:
         first_seed = args.seed + (writer.num_episodes if args.resume else 0)
         seeds = list(range(first_seed, first_seed + args.episodes))
         _record_run(args, seeds)
-        progress = tqdm(expert_episodes(seeds, config, args.num_envs), total=len(seeds), unit="episode")
+        progress = tqdm(expert_episodes(seeds, config, args.num_envs, ray_address=args.ray), total=len(seeds),
+                        unit="episode")
         stop = _StopOnCtrlC()
         try:
             for episode in progress:
@@ -93,6 +98,8 @@ def main(argv=None) -> dict:
                     break
         except KeyboardInterrupt:  # the second Ctrl-C: abandon the episode in progress
             del episodes[writer.episodes_written:]
+        except WorkerDied as error:
+            failure = f"{error}; {len(episodes)} episodes were written. Run again with --resume to record the rest."
         finally:
             stop.restore()
         if stop.requested:
@@ -109,6 +116,8 @@ def main(argv=None) -> dict:
         episodes_per_min=round(len(episodes) / minutes, 2) if minutes > 0 else None,
     )
     print(json.dumps(summary))
+    if failure:
+        sys.exit(f"collect_demos: {failure}")
     return summary
 
 

@@ -13,6 +13,7 @@ them together.
 import json
 import sys
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -21,8 +22,10 @@ import _runtime_env  # noqa: F401,E402  (before torch)
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-from pipeline.evaluation import CONTROLLERS, EVAL_SEED_OFFSET, evaluate, make_controller, markdown_table  # noqa: E402
+from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, controller_factory, evaluate,  # noqa: E402
+                                 evaluate_on_ray, make_controller, markdown_table)
 from pipeline.perception import DEFAULT_MATCHER, MatcherName  # noqa: E402
+from pipeline.distributed import with_ray_default  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
 from pipeline.viz import pick_frames, save_servo_strip  # noqa: E402
 from tasks import Variant  # noqa: E402
@@ -45,7 +48,10 @@ class EvalArgs:
     variant: Variant = "default"
     """Task variant."""
     num_envs: int = 1
-    """Parallel envs (CPU: worker processes); results do not depend on it."""
+    """Parallel envs (CPU: worker processes), or Ray workers with --ray; results do not depend on it."""
+    ray: str | None = None
+    """Run the episodes on Ray: ``--ray`` alone starts a local instance, ``--ray auto`` or
+    ``--ray HOST:PORT`` joins a cluster."""
     ibvs_gain: float = 10.0
     """Proportional gain of the IBVS law (action per normalised error)."""
     out: Path = Path("reports/eval")
@@ -58,7 +64,7 @@ class EvalArgs:
 
 def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     """The arguments, the checkpoints by label and the controllers to run."""
-    args = tyro.cli(EvalArgs, args=argv, description=__doc__)
+    args = tyro.cli(EvalArgs, args=with_ray_default(sys.argv[1:] if argv is None else argv), description=__doc__)
     checkpoints = {}
     for item in args.checkpoint:
         label, _, path = item.rpartition("=")
@@ -79,14 +85,27 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
-    env = make_servo_env(args.matcher, variant=args.variant, num_envs=args.num_envs)
+    make_env = partial(make_servo_env, args.matcher, variant=args.variant)
+    if args.ray is not None:
+        from pipeline.distributed import connect
+
+        connect(args.ray, num_cpus=args.num_envs)
+        env = None
+    else:
+        env = make_env(num_envs=args.num_envs)
     results = {}
     try:
         runs = [(label, "checkpoint", path) for label, path in checkpoints.items() if "checkpoint" in controllers]
         runs += [(name, name, None) for name in controllers if name != "checkpoint"]
         for name, controller, checkpoint in runs:
-            policy = make_controller(controller, env, checkpoint=checkpoint, ibvs_gain=args.ibvs_gain)
-            summary, episodes = evaluate(env, policy, args.episodes, args.seed_offset, desc=name, record_first=True)
+            if env is None:
+                summary, episodes = evaluate_on_ray(make_env, controller_factory(controller, checkpoint, args.ibvs_gain),
+                                                    args.episodes, args.num_envs, args.seed_offset, desc=name,
+                                                    record_first=True)
+            else:
+                policy = make_controller(controller, env, checkpoint=checkpoint, ibvs_gain=args.ibvs_gain)
+                summary, episodes = evaluate(env, policy, args.episodes, args.seed_offset, desc=name,
+                                             record_first=True)
             results[name] = summary
             first = episodes[0]
             idx = pick_frames(len(first.images))
@@ -96,7 +115,8 @@ def main(argv=None) -> dict:
                              title=f"{name}, seed {first.seed}")
             print(json.dumps({"controller": name, **summary}))
     finally:
-        env.close()
+        if env is not None:
+            env.close()
     (args.out / "results.json").write_text(json.dumps(results, indent=2))
     (args.out / "results.md").write_text(markdown_table(results))
     print(json.dumps(results))

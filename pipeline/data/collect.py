@@ -9,6 +9,7 @@ on the seeds, not on the number of envs. The caller alone writes the dataset.
 """
 
 from dataclasses import dataclass
+from functools import partial
 from typing import Iterator, Literal
 
 import numpy as np
@@ -59,6 +60,11 @@ class DartExpert:
         return torch.as_tensor(np.concatenate(executed))
 
 
+def make_dart_expert(env, noise: float) -> DartExpert:
+    """The DART expert policy for ``env`` (one per env; a module-level function, so Ray can ship it)."""
+    return DartExpert(MinkExpert.from_env(env), noise, env.unwrapped.num_envs)
+
+
 def make_demo_env(config: CollectConfig, num_envs: int = 1):
     return make_servo_env(config.matcher, variant=config.variant, num_envs=num_envs,
                           num_distractors=config.num_distractors, control_mode=config.control_mode)
@@ -75,11 +81,21 @@ def _keep_frame(policy: DartExpert):
     return on_step
 
 
-def expert_episodes(seeds: list[int], config: CollectConfig, num_envs: int = 1) -> Iterator[Episode]:
-    """Yield one recorded ``Episode`` per seed (``frames``: the dataset rows), in seed order."""
+def expert_episodes(seeds: list[int], config: CollectConfig, num_envs: int = 1,
+                    ray_address: str | None = None) -> Iterator[Episode]:
+    """Yield one recorded ``Episode`` per seed (``frames``: the dataset rows), in seed order, from
+    ``num_envs`` parallel envs, or from ``num_envs`` Ray workers when ``ray_address`` is given
+    (``"local"``, ``"auto"`` or ``HOST:PORT``; see ``pipeline.distributed``)."""
+    if ray_address is not None:
+        from pipeline.distributed import connect, ray_episodes
+
+        connect(ray_address, num_cpus=num_envs)
+        yield from ray_episodes(seeds, partial(make_demo_env, config), partial(make_dart_expert, noise=config.noise),
+                                _keep_frame, num_workers=num_envs)
+        return
     env = make_demo_env(config, num_envs)
     try:
-        policy = DartExpert(MinkExpert.from_env(env), config.noise, num_envs)
+        policy = make_dart_expert(env, config.noise)
         yield from run_episodes(env, policy, seeds, on_step=_keep_frame(policy))
     finally:
         env.close()

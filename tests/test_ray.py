@@ -1,0 +1,101 @@
+"""Collection and evaluation on a local Ray instance give what a local run gives; a worker that
+dies keeps the finished episodes valid and ``--resume`` fills in the rest. Skipped without the
+``ray`` extra (``pip install -e '.[ray]'``)."""
+
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "scripts"))
+import collect_demos  # noqa: E402
+
+from pipeline.distributed import connect, with_ray_default  # noqa: E402
+from pipeline.evaluation import controller_factory, evaluate, evaluate_on_ray  # noqa: E402
+from pipeline.servo_env import make_servo_env  # noqa: E402
+
+COLUMNS = ("observation.state", "observation.environment_state", "action", "next.reward", "episode_index",
+           "frame_index")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_ray():
+    connect("local", num_cpus=2)
+    yield
+    ray.shutdown()
+
+
+def table(root: Path) -> dict[str, np.ndarray]:
+    data = LeRobotDataset(f"local/{root.name}", root=root).hf_dataset.with_format("numpy")
+    return {c: np.stack(data[c]) for c in COLUMNS}
+
+
+def assert_same_frames(a: Path, b: Path):
+    ta, tb = table(a), table(b)
+    for column in COLUMNS:
+        np.testing.assert_array_equal(ta[column], tb[column], err_msg=column)
+
+
+def test_ray_flag_parsing():
+    assert with_ray_default(["--ray"]) == ["--ray", "local"]
+    assert with_ray_default(["--ray", "--episodes", "2"]) == ["--ray", "local", "--episodes", "2"]
+    assert with_ray_default(["--ray", "auto"]) == ["--ray", "auto"]
+
+
+def test_collection_through_ray_is_frame_for_frame_a_local_run(tmp_path):
+    local, remote = tmp_path / "local", tmp_path / "remote"
+    collect_demos.main(["--episodes", "3", "--root", str(local), "--seed", "7", "--noise", "0.3"])
+    summary = collect_demos.main(["--episodes", "3", "--root", str(remote), "--seed", "7", "--noise", "0.3",
+                                  "--ray", "--num-envs", "2"])
+    assert summary["episodes"] == 3
+    assert_same_frames(local, remote)
+    parquet = lambda root: b"".join(p.read_bytes() for p in sorted((root / "data").rglob("*.parquet")))
+    assert parquet(local) == parquet(remote)
+
+
+def test_a_dead_worker_keeps_finished_episodes_and_resume_completes(tmp_path):
+    clean, broken = tmp_path / "clean", tmp_path / "broken"
+    collect_demos.main(["--episodes", "4", "--root", str(clean), "--seed", "20"])
+
+    def kill_a_worker_after_the_first_episode():
+        deadline = time.time() + 600
+        while time.time() < deadline:
+            try:
+                if json.loads((broken / "meta" / "info.json").read_text())["total_episodes"] >= 1:
+                    break
+            except (OSError, ValueError, KeyError):  # not written yet, or being written
+                pass
+            time.sleep(0.5)
+        ray.kill(ray.get_actor("servo-worker-1"))
+
+    killer = threading.Thread(target=kill_a_worker_after_the_first_episode, daemon=True)
+    killer.start()
+    with pytest.raises(SystemExit, match="--resume"):
+        collect_demos.main(["--episodes", "4", "--root", str(broken), "--seed", "20", "--ray", "--num-envs", "2"])
+    killer.join(timeout=60)
+    kept = LeRobotDataset("local/broken", root=broken)
+    assert 1 <= kept.meta.total_episodes < 4 and len(kept) == kept.meta.total_frames
+    collect_demos.main(["--episodes", str(4 - kept.meta.total_episodes), "--root", str(broken), "--seed", "20",
+                        "--resume"])
+    assert_same_frames(clean, broken)
+
+
+def test_evaluation_through_ray_matches_local():
+    env = make_servo_env()
+    try:
+        local, _ = evaluate(env, controller_factory("ibvs")(env), 3, seed_offset=1_000_000)
+    finally:
+        env.close()
+    remote, episodes = evaluate_on_ray(make_servo_env, controller_factory("ibvs"), 3, num_workers=2,
+                                       seed_offset=1_000_000, record_first=True)
+    assert remote == local
+    assert len(episodes[0].images) == episodes[0].length + 1 and not episodes[1].images
