@@ -1,41 +1,60 @@
-"""Writing demonstrations into a LeRobot v3 dataset, with a lifecycle that cannot lose data.
+"""Writing demonstrations into a LeRobot v3 dataset, one atomic commit per episode.
 
 ::
 
-    with DemoWriter(root, num_axes=2, resume=args.resume, overwrite=args.overwrite) as writer:
+    with DemoWriter(root, num_axes=2, resume=args.resume, overwrite=args.overwrite,
+                    settings=config.data_settings()) as writer:
         for episode in ...:
             for step in ...:
                 writer.add_frame(image=..., state=..., environment_state=..., action=...,
                                  reward=r, done=d, truncated=tr, success=s)
-            writer.end_episode()          # encodes the video, writes parquet + metadata
-    # leaving the block always discards an unfinished episode and finalizes the dataset
+            writer.end_episode(seed=seed)   # encodes the video, writes the files, commits
+    # leaving the block always discards an unfinished episode
 
-**Opening** (in the constructor, before any simulation starts):
+**Crash safety** (docs/design.md, "Crash safety"). lerobot writes into a staging directory
+``<parent>/.<name>.staging``, never into ``root``. The staging directory is a copy of the
+committed dataset made of hard links (``staging.clone_tree``: no data is copied). Every episode
+goes into its own new files (the data parquet, the video and the episode-metadata parquet; the
+file-size limits are set so that lerobot starts new files for every episode) whose writers are
+closed, footers written, before the commit; ``meta/info.json``, ``meta/stats.json``,
+``meta/tasks.parquet`` and the run log are private copies in the staging directory. The commit
+swaps the staging directory and ``root`` in one atomic ``renameat2(RENAME_EXCHANGE)``, so ``root``
+is at every instant the dataset before an episode or the dataset after it: a SIGKILL, a full disk
+or a power loss (files are fsynced before the swap) loses at most the episode in flight. A new
+dataset appears at ``root`` with its first episode; ``overwrite`` replaces the old one only then.
 
+**Opening** (in the constructor, before any simulation starts; "nothing was changed" on every
+error):
+
+- ``root`` is a file: ``NotADirectoryError``.
 - ``root`` absent: a new dataset is created (also with ``resume``).
-- ``root`` present and neither flag: ``FileExistsError`` naming both flags; nothing is touched.
-- ``overwrite``: the existing dataset is deleted and a new one created. Only a LeRobot dataset
-  (``meta/info.json``) or an empty directory is ever deleted.
-- ``resume``: new episodes are appended. The existing ``meta/info.json`` is compared with the
-  declared schema (fps and every feature's dtype, shape and names) *before* anything is opened;
-  a mismatch raises ``SchemaMismatchError`` listing the differing features, with the files
-  unchanged. Appending uses ``LeRobotDataset.resume`` (lerobot 0.6.1), which starts new
-  parquet and video files after the existing ones.
+- ``root`` present and neither flag: ``FileExistsError`` naming both flags.
+- ``overwrite``: the existing dataset is replaced by the new one at its first commit. Only a
+  LeRobot dataset (``meta/info.json``) or an empty directory is ever replaced.
+- ``resume``: new episodes are appended. Before anything is opened: the schema (fps and every
+  feature's dtype, shape and names) must match (``SchemaMismatchError``), the data-defining
+  ``settings`` must match the ones the dataset was recorded with (``SettingsMismatchError``), and
+  the dataset is checked against its own metadata (``validate.check_dataset``). A damaged dataset
+  (written by an older writer that was killed, or changed by hand) is repaired to its last
+  complete episode (``validate.repair_dataset``: ``repair_report`` says what was dropped) or, if
+  that is impossible, refused with ``DatasetDamagedError``.
+
+**Run log**: ``<root>/collect_runs.json`` holds one entry per run: ``run_info``, ``settings``, the
+first episode index and the seeds of the episodes actually committed (updated within each
+commit, so it always agrees with the data).
 
 **Closing**: ``close()`` (idempotent; ``__exit__`` calls it on every exit path, including
-``KeyboardInterrupt``) drops the unfinished episode's buffered frames and temporary images and
-calls ``LeRobotDataset.finalize()``, which flushes the episode metadata and writes the parquet
-footers. A dataset this writer created that got no finished episode is removed again (an
-empty LeRobot dataset does not load). A Ctrl-C that arrives while ``end_episode`` is saving is held back until the episode is
-completely written, so an interrupt never leaves half an episode on disk. A hard kill (SIGKILL,
-power loss) is not covered: lerobot keeps its parquet writers open between episodes.
+``KeyboardInterrupt``) drops the unfinished episode and the staging directory. A Ctrl-C that
+arrives while ``end_episode`` is saving is held back until the episode is committed.
 """
 
 import json
 import logging
+import os
 import shutil
 import signal
 import threading
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -43,14 +62,28 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.data.schema import DEFAULT_TASK, FPS, IMAGE_KEY, ROBOT_TYPE, servo_features
+from pipeline.data.staging import check_exchange_supported, clone_tree, exchange, fsync_tree, sync_tree
+from pipeline.data.validate import INFO_PATH, RUNS_LOG, DatasetDamagedError, check_dataset, repair_dataset
 
 logger = logging.getLogger(__name__)
 
-INFO_PATH = Path("meta") / "info.json"
+ONE_FILE_PER_EPISODE_MB = 1e-6
+"""lerobot's data / video file-size limits (MB) while recording: below any file, so every episode
+starts new files and no committed file is ever opened for writing again."""
 
 
 class SchemaMismatchError(ValueError):
     """``resume`` was asked for on a dataset whose schema differs from the declared one."""
+
+
+class SettingsMismatchError(ValueError):
+    """``resume`` was asked for with data-defining settings other than the dataset's."""
+
+
+def settings_differences(recorded: dict, requested: dict) -> list[str]:
+    """Settings of ``requested`` whose value differs from ``recorded`` (keys missing there are not compared)."""
+    return [f"{key}: dataset {recorded[key]!r}, requested {value!r}"
+            for key, value in requested.items() if key in recorded and recorded[key] != value]
 
 
 def schema_differences(existing_info: dict, features: dict[str, dict], fps: int) -> list[str]:
@@ -108,32 +141,50 @@ class DemoWriter:
             ``(e_x, e_y, gamma, a_prev_x, a_prev_y[, a_prev_z])``.
         fps: control rate (Hz).
         task: the one-line task description stored with every frame.
-        resume: append to an existing dataset of the same schema.
-        overwrite: delete an existing dataset at ``root`` and start a new one.
+        resume: append to an existing dataset of the same schema and settings.
+        overwrite: replace an existing dataset at ``root`` with a new one.
+        settings: what defines the meaning of a frame beyond the schema (matcher, noise, scene
+            options, control mode...): recorded in the run log, and on ``resume`` compared with
+            the dataset's.
+        run_info: anything else to record in this run's run-log entry (e.g. the command line).
         **create_kwargs: passed to ``LeRobotDataset.create`` / ``resume`` (e.g. ``rgb_encoder``,
-            ``image_writer_threads``, ``streaming_encoding``).
+            ``image_writer_threads``, ``streaming_encoding``; ``batch_encoding_size`` must stay 1,
+            since a commit needs the episode's video).
     """
 
     def __init__(self, root: str | Path, repo_id: str | None = None, *, num_axes: int = 2,
                  state_names: list[str] | None = None, fps: int = FPS, task: str = DEFAULT_TASK,
-                 resume: bool = False, overwrite: bool = False, **create_kwargs):
+                 resume: bool = False, overwrite: bool = False, settings: dict | None = None,
+                 run_info: dict | None = None, **create_kwargs):
         if resume and overwrite:
             raise ValueError("resume and overwrite exclude each other: resume appends episodes, "
                              "overwrite deletes the existing dataset")
+        if create_kwargs.get("batch_encoding_size", 1) != 1:
+            raise ValueError("batch_encoding_size must be 1: an episode is committed with its video")
         self.root = Path(root)
+        self.staging = self.root.parent / f".{self.root.name}.staging"
         self.repo_id = repo_id or f"local/{self.root.name}"
         self.features = servo_features(num_axes, state_names)
         self.fps = fps
         self.task = task
+        self.settings = dict(settings or {})
+        self.repair_report: str | None = None
+        """What ``resume`` repaired (None if the dataset was consistent)."""
         self._closed = False
-        self._created = False
+        self._replace = False
+        self._previous_runs: list[dict] = []
+        self._run = dict(run_info or {}, settings=self.settings, started=time.strftime("%Y-%m-%dT%H:%M:%S"),
+                         first_episode=None, seeds=[])
         self.dataset = self._open(resume, overwrite, create_kwargs)
         self.episodes_written = 0
-        """Episodes saved by this writer (the dataset may hold more when resumed)."""
+        """Episodes committed by this writer (the dataset may hold more when resumed)."""
 
     # ------------------------------------------------------------------ opening
     def _open(self, resume: bool, overwrite: bool, create_kwargs: dict) -> LeRobotDataset:
         info_path = self.root / INFO_PATH
+        if self.root.exists() and not self.root.is_dir():
+            raise NotADirectoryError(f"{self.root} is a file, not a dataset directory. Pass a directory as the root "
+                                     "(a new one, or an existing dataset with --resume). Nothing was changed.")
         if self.root.exists():
             is_dataset = info_path.is_file()
             if not (resume or overwrite):
@@ -144,31 +195,78 @@ class DemoWriter:
             if not is_dataset and any(self.root.iterdir()):
                 raise FileExistsError(f"{self.root} exists and is not a LeRobot dataset (no {INFO_PATH}); "
                                       "refusing to resume into or delete it. Choose another root.")
-            if overwrite:
-                logger.warning("overwrite: deleting the existing dataset at %s", self.root)
-                shutil.rmtree(self.root)
-            elif is_dataset:
-                return self._resume(json.loads(info_path.read_text()), create_kwargs)
+        self.root.parent.mkdir(parents=True, exist_ok=True)
+        check_exchange_supported(self.root.parent)
+        if self.root.exists() and resume and info_path.is_file():
+            return self._resume(create_kwargs)
+        self._discard_staging()
+        if self.root.exists():
+            if info_path.is_file():
+                logger.warning("overwrite: the dataset at %s is replaced when the first episode is committed",
+                               self.root)
+                self._replace = True
             else:
-                self.root.rmdir()  # an empty directory: LeRobotDataset.create wants to make it itself
-        self._created = True
-        return LeRobotDataset.create(self.repo_id, fps=self.fps, features=self.features, root=self.root,
-                                     robot_type=ROBOT_TYPE, use_videos=True, **create_kwargs)
+                self.root.rmdir()  # an empty directory: the first commit puts the dataset there
+        dataset = LeRobotDataset.create(self.repo_id, fps=self.fps, features=self.features, root=self.staging,
+                                        robot_type=ROBOT_TYPE, use_videos=True, **create_kwargs)
+        return self._one_file_per_episode(dataset)
 
-    def _resume(self, info: dict, create_kwargs: dict) -> LeRobotDataset:
-        differences = schema_differences(info, self.features, self.fps)
+    def _resume(self, create_kwargs: dict) -> LeRobotDataset:
+        check = check_dataset(self.root)
+        if check.fatal:
+            raise DatasetDamagedError(f"cannot resume {check.describe()}")
+        differences = schema_differences(json.loads((self.root / INFO_PATH).read_text()), self.features, self.fps)
         if differences:
             raise SchemaMismatchError(
                 f"cannot resume {self.root}: its schema differs from the requested one:\n  "
                 + "\n  ".join(differences)
                 + "\nNothing was changed. Record into a new root, or pass --overwrite to replace it.")
-        # Frames of an episode that a killed process never saved would be mixed into the next one.
-        stale = self.root / "images"
-        if stale.exists():
-            shutil.rmtree(stale)
-        dataset = LeRobotDataset.resume(self.repo_id, root=self.root, **create_kwargs)
+        runs_path = self.root / RUNS_LOG
+        self._previous_runs = json.loads(runs_path.read_text()) if runs_path.is_file() else []
+        self._check_settings()
+        if not check.ok:
+            self.repair_report = repair_dataset(self.root, check)
+            logger.warning(self.repair_report)
+            self._previous_runs = json.loads(runs_path.read_text())
+        self._discard_staging()
+        clone_tree(self.root, self.staging)
+        dataset = LeRobotDataset.resume(self.repo_id, root=self.staging, **create_kwargs)
         logger.info("resuming %s: %d episodes, %d frames", self.root, dataset.num_episodes, dataset.num_frames)
+        return self._one_file_per_episode(dataset)
+
+    def _check_settings(self) -> None:
+        recorded = next((run.get("settings", run.get("config")) for run in reversed(self._previous_runs)
+                         if "settings" in run or "config" in run), None)
+        if recorded is None:
+            if self.settings:
+                logger.warning("%s records no settings: cannot check that %s match its episodes", self.root,
+                               self.settings)
+            return
+        differences = settings_differences(recorded, self.settings)
+        if differences:
+            raise SettingsMismatchError(
+                f"cannot resume {self.root}: its episodes were recorded with other settings:\n  "
+                + "\n  ".join(differences)
+                + "\nNothing was changed. Resume with the dataset's settings, or record into another root.")
+        unrecorded = sorted(set(self.settings) - set(recorded))
+        if unrecorded:
+            logger.warning("%s does not record %s: assuming its episodes used %s", self.root, unrecorded,
+                           {k: self.settings[k] for k in unrecorded})
+
+    def _one_file_per_episode(self, dataset: LeRobotDataset) -> LeRobotDataset:
+        dataset.meta.info.data_files_size_in_mb = ONE_FILE_PER_EPISODE_MB
+        dataset.meta.info.video_files_size_in_mb = ONE_FILE_PER_EPISODE_MB
         return dataset
+
+    def _discard_staging(self) -> None:
+        """Remove a staging directory (never a committed dataset: the episode in flight when a writer died)."""
+        if self.staging.exists():
+            shutil.rmtree(self.staging)
+
+    @property
+    def recorded_seeds(self) -> set[int]:
+        """Seeds of the episodes the run log says are in the dataset (this run's included)."""
+        return {seed for run in (*self._previous_runs, self._run) if "first_episode" in run for seed in run["seeds"]}
 
     # ------------------------------------------------------------------ writing
     @property
@@ -184,7 +282,7 @@ class DemoWriter:
     def pending_frames(self) -> int:
         """Frames buffered for the unfinished episode."""
         buffer = self.dataset.writer.episode_buffer
-        return 0 if buffer is None else buffer["size"]
+        return 0 if buffer is None else buffer.get("size", 0)  # a failed save leaves a buffer without "size"
 
     def add_frame(self, *, image: np.ndarray, state, environment_state, action, reward: float,
                   done: bool, truncated: bool, success: bool) -> None:
@@ -212,14 +310,41 @@ class DemoWriter:
             "task": self.task,
         })
 
-    def end_episode(self) -> None:
-        """Save the buffered frames as one episode (video encoding happens here)."""
+    def end_episode(self, seed: int | None = None) -> None:
+        """Save the buffered frames as one episode (video encoding happens here) and commit it;
+        ``seed`` (the episode's seed) goes into the run log."""
         self._check_open()
         if self.pending_frames == 0:
             raise RuntimeError("end_episode() with no frames: call add_frame() first")
         with _sigint_deferred():
             self.dataset.save_episode()
+            self.dataset.writer.close_writer()  # the data parquet's footer
+            self.dataset.meta._close_writer()  # the episode-metadata parquet's footer (lerobot 0.6.1)
+            if self._run["first_episode"] is None:
+                self._run["first_episode"] = self.num_episodes - 1
+            if seed is not None:
+                self._run["seeds"].append(int(seed))
+            (self.staging / RUNS_LOG).write_text(json.dumps([*self._previous_runs, self._run], indent=2))
+            self._commit()
             self.episodes_written += 1
+            self._prepare_next_staging()
+
+    def _commit(self) -> None:
+        """Swap the staging directory (the dataset with the new episode) in at ``root``."""
+        shutil.rmtree(self.staging / "images", ignore_errors=True)  # the saved episode's emptied frame folders
+        fsync_tree(self.staging)
+        if self.root.exists():
+            exchange(self.staging, self.root)  # root: the new state; staging: the previous one
+        else:
+            os.rename(self.staging, self.root)
+
+    def _prepare_next_staging(self) -> None:
+        if self._replace or not self.staging.exists():
+            self._discard_staging()  # with overwrite: the replaced dataset
+            self._replace = False
+            clone_tree(self.root, self.staging)
+        else:
+            sync_tree(self.root, self.staging)
 
     def discard_episode(self) -> None:
         """Drop the unfinished episode's frames (and their temporary images)."""
@@ -228,23 +353,20 @@ class DemoWriter:
             self.dataset.clear_episode_buffer(delete_images=True)
 
     def close(self) -> None:
-        """Discard the unfinished episode and finalize the dataset (idempotent)."""
+        """Discard the unfinished episode and the staging directory (idempotent)."""
         if self._closed:
             return
         self._closed = True
         try:
             if self.pending_frames:
                 logger.warning("discarding an unfinished episode of %d frames", self.pending_frames)
-                self.dataset.clear_episode_buffer(delete_images=True)
         finally:
             with _sigint_deferred():
-                self.dataset.finalize()
-            images = self.root / "images"
-            if images.is_dir() and not any(images.rglob("*.png")):
-                shutil.rmtree(images)
-            if self._created and self.num_episodes == 0:
-                logger.warning("no episode was finished: removing the empty dataset %s", self.root)
-                shutil.rmtree(self.root)
+                try:  # stops lerobot's image writer; every committed episode's files are already closed
+                    self.dataset.finalize()
+                except Exception as error:  # noqa: BLE001 - e.g. a full disk: only the staging copy is affected
+                    logger.warning("finalizing the staging copy failed (%s); the committed dataset is intact", error)
+                self._discard_staging()
 
     def __enter__(self) -> "DemoWriter":
         return self
