@@ -5,9 +5,12 @@
     lerobot-dataset-viz --repo-id local/ur5e_servo_demos --root datasets/ur5e_servo_demos --episode-index 0
 
 Episode i uses seed ``--seed + i`` (continuing after the dataset's existing episodes with
-``--resume``). Ctrl-C stops after the episode in progress (a second Ctrl-C abandons it); every finished
-episode is kept and the dataset still loads. The run's config
-is appended to ``<root>/collect_runs.json``. Last printed line: one JSON summary.
+``--resume``). Every finished episode is committed atomically: Ctrl-C (it stops after the episode in
+progress; a second one abandons it), a SIGKILL or a full disk lose at most the episode in flight, and
+``--resume`` checks (and if needed repairs) the dataset and refuses other data-defining settings
+(matcher, noise, distractors, control mode). The run's config and the seeds it wrote are logged in
+``<root>/collect_runs.json``. Last printed line: one JSON summary (``interrupted``, ``error``); the exit
+status is 0 only if all requested episodes were written (130 after Ctrl-C, 1 after an error).
 """
 
 import argparse
@@ -23,7 +26,7 @@ import _runtime_env  # noqa: F401,E402  (before torch)
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from pipeline.data import DemoWriter, SchemaMismatchError  # noqa: E402
+from pipeline.data import DemoWriter, check_dataset  # noqa: E402
 from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
 
 DEFAULT_NAME = "ur5e_servo_demos"
@@ -59,14 +62,20 @@ def main(argv=None) -> dict:
                            torch_threads=1 if args.num_envs > 1 else 2)
     try:
         writer = DemoWriter(args.root, args.repo_id, num_axes=3 if args.with_vz else 2,
-                            resume=args.resume, overwrite=args.overwrite)
-    except (FileExistsError, SchemaMismatchError, ValueError) as error:
+                            resume=args.resume, overwrite=args.overwrite, settings=config.data_settings(),
+                            run_info=dict(args={k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+                                          config=asdict(config)))
+    except (OSError, ValueError) as error:  # exists / not a directory / schema / settings / damaged
         sys.exit(f"collect_demos: {error}")
-    episodes, start = [], time.perf_counter()
+    if writer.repair_report:
+        print(f"collect_demos: {writer.repair_report}", file=sys.stderr)
+    episodes, start, interrupted, error = [], time.perf_counter(), False, None
     with writer:
         first_seed = args.seed + (writer.num_episodes if args.resume else 0)
         seeds = list(range(first_seed, first_seed + args.episodes))
-        _record_run(args, config, seeds)
+        if repeated := sorted(writer.recorded_seeds.intersection(seeds)):
+            sys.exit(f"collect_demos: {args.root} already holds episodes of seeds {repeated[0]}..{repeated[-1]}; "
+                     "choose another --seed")
         progress = tqdm(expert_episodes(seeds, config, args.num_envs), total=len(seeds), unit="episode")
         stop = _StopOnCtrlC()
         try:
@@ -74,22 +83,31 @@ def main(argv=None) -> dict:
                 for frame in episode.frames:
                     writer.add_frame(**frame)
                 episodes.append(episode)
-                writer.end_episode()
+                writer.end_episode(seed=episode.seed)
                 progress.set_postfix(success=f"{np.mean([e.success for e in episodes]):.2f}",
                                      px=f"{episode.final_px_error:.2f}")
                 if stop.requested:
                     break
         except KeyboardInterrupt:  # the second Ctrl-C: abandon the episode in progress
-            del episodes[writer.episodes_written:]
+            interrupted = True
+        except OSError as exc:  # e.g. the disk is full: every committed episode is intact
+            error = f"{type(exc).__name__}: {exc}"
+            print(f"\ncollect_demos: {error}\nThe dataset keeps its {writer.num_episodes} committed episodes; "
+                  "fix the cause and continue with --resume.", file=sys.stderr)
         finally:
             stop.restore()
-        if stop.requested:
+            del episodes[writer.episodes_written:]  # the one whose commit did not happen
+        interrupted |= stop.requested
+        if interrupted:
             print(f"\ninterrupted: keeping {len(episodes)} finished episodes", file=sys.stderr)
         total_episodes, total_frames = writer.num_episodes, writer.num_frames
+    if args.root.exists() and error is None and not (check := check_dataset(args.root)).ok:
+        error = f"the dataset is inconsistent: {check.describe()}"
     minutes = (time.perf_counter() - start) / 60
     steps = [e.steps_to_threshold for e in episodes if e.steps_to_threshold is not None]
     summary = dict(
-        root=str(args.root), episodes=len(episodes), frames=sum(len(e.frames) for e in episodes),
+        root=str(args.root), requested=args.episodes, episodes=len(episodes),
+        frames=sum(len(e.frames) for e in episodes), interrupted=interrupted, error=error,
         dataset_episodes=total_episodes, dataset_frames=total_frames,
         success_rate=float(np.mean([e.success for e in episodes])) if episodes else 0.0,
         median_final_px_error=float(np.median([e.final_px_error for e in episodes])) if episodes else None,
@@ -98,6 +116,13 @@ def main(argv=None) -> dict:
     )
     print(json.dumps(summary))
     return summary
+
+
+def exit_status(summary: dict) -> int:
+    """0 if the run wrote every requested episode, 130 after Ctrl-C, 1 otherwise."""
+    if summary["episodes"] == summary["requested"] and summary["error"] is None:
+        return 0
+    return 130 if summary["interrupted"] else 1
 
 
 class _StopOnCtrlC:
@@ -119,14 +144,5 @@ class _StopOnCtrlC:
         signal.signal(signal.SIGINT, self._previous)
 
 
-def _record_run(args, config: CollectConfig, seeds: list[int]):
-    """Append this run's arguments to ``<root>/collect_runs.json`` (next to the data they produced)."""
-    path = args.root / "collect_runs.json"
-    runs = json.loads(path.read_text()) if path.exists() else []
-    runs.append(dict(args={k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-                     config=asdict(config), seeds=[seeds[0], seeds[-1]], started=time.strftime("%Y-%m-%dT%H:%M:%S")))
-    path.write_text(json.dumps(runs, indent=2))
-
-
 if __name__ == "__main__":
-    main()
+    sys.exit(exit_status(main()))

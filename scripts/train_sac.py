@@ -3,11 +3,15 @@
     python scripts/collect_demos.py --episodes 50 --noise 0.3        # demos (noise: recoveries)
     python scripts/train_sac.py --bc-warmstart --demos datasets/ur5e_servo_demos
     python scripts/train_sac.py --out runs/scratch                    # SAC from scratch
-    python scripts/train_sac.py --out runs/warm --resume              # continue after Ctrl-C
+    python scripts/train_sac.py --bc-warmstart --resume               # continue after Ctrl-C / a kill
 
 Writes to --out: checkpoint.pt (resume), agent.pt (evaluate.py --checkpoint), config.json,
 train_episodes.csv, eval.csv, return_vs_episodes.png, alpha_loss_vs_episodes.png,
 success_vs_episodes.png, final_eval.json. Last printed line: one JSON object.
+
+``--resume`` must repeat the run's flags: other settings are refused (only --online-episodes and
+--final-eval-episodes may change; the change is printed and recorded in config.json), as is a
+damaged checkpoint, before anything is written.
 """
 
 import argparse
@@ -21,7 +25,7 @@ import _runtime_env  # noqa: F401,E402  (before torch)
 import torch  # noqa: E402
 
 from pipeline.rl.sac import SACConfig  # noqa: E402
-from pipeline.rl.train import CHECKPOINT, TrainConfig, train  # noqa: E402
+from pipeline.rl.train import CHECKPOINT, CheckpointError, ResumeMismatchError, TrainConfig, train  # noqa: E402
 
 
 def parse_args(argv=None) -> TrainConfig:
@@ -66,7 +70,10 @@ def parse_args(argv=None) -> TrainConfig:
 
 
 def main(argv=None) -> dict:
-    result = train(parse_args(argv))
+    try:
+        result = train(parse_args(argv))
+    except (CheckpointError, ResumeMismatchError) as error:
+        sys.exit(f"train_sac: {error}")
     print(json.dumps(result))
     return result
 

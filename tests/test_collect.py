@@ -44,7 +44,10 @@ def test_summary_and_dataset_agree(dataset):
     item = ds[0]
     assert item["observation.images.wrist"].shape == (3, 256, 256)
     assert item["observation.state"].shape == (5,)
-    assert json.loads((root / "collect_runs.json").read_text())[0]["seeds"] == [3, 4]
+    assert summary["requested"] == 2 and summary["interrupted"] is False and summary["error"] is None
+    run = json.loads((root / "collect_runs.json").read_text())[0]
+    assert run["seeds"] == [3, 4] and run["first_episode"] == 0
+    assert run["settings"] == CollectConfig(torch_threads=2).data_settings()
 
 
 def test_replaying_recorded_actions_reproduces_recorded_states(dataset):
@@ -82,8 +85,25 @@ def test_resume_appends_with_the_next_seeds(tmp_path):
     summary = collect_demos.main(["--episodes", "1", "--root", str(root), "--seed", "10", "--resume"])
     assert summary["dataset_episodes"] == 2
     runs = json.loads((root / "collect_runs.json").read_text())
-    assert [r["seeds"] for r in runs] == [[10, 10], [11, 11]]
+    assert [r["seeds"] for r in runs] == [[10], [11]]
     assert LeRobotDataset("local/resumed", root=root).meta.total_episodes == 2
+    before = tree_digest(root)
+    for flags, setting in ((["--matcher", "pixel_ncc"], "matcher"), (["--num-distractors", "0"], "num_distractors"),
+                           (["--noise", "0.3"], "noise")):
+        with pytest.raises(SystemExit, match=f"other settings:\n  {setting}: dataset"):
+            collect_demos.main(["--episodes", "1", "--root", str(root), "--resume", *flags])
+    with pytest.raises(SystemExit, match="already holds episodes of seeds 10..11"):
+        collect_demos.main(["--episodes", "2", "--root", str(root), "--seed", "8", "--resume"])
+    assert tree_digest(root) == before
+
+
+def test_a_regular_file_as_root_is_refused_before_anything_is_written(tmp_path):
+    root = tmp_path / "file"
+    root.write_text("not a dataset")
+    for flags in ([], ["--resume"], ["--overwrite"]):
+        with pytest.raises(SystemExit, match="is a file, not a dataset directory"):
+            collect_demos.main(["--episodes", "1", "--root", str(root), *flags])
+    assert root.read_text() == "not a dataset" and sorted(p.name for p in tmp_path.iterdir()) == ["file"]
 
 
 def test_sigint_keeps_finished_episodes(tmp_path):
@@ -103,8 +123,10 @@ def test_sigint_keeps_finished_episodes(tmp_path):
         process.send_signal(signal.SIGINT)
         process.wait(timeout=120)
     text = log.read_text()
-    assert process.returncode == 0, text[-2000:]
+    assert process.returncode == 130, text[-2000:]  # the run did not write what was asked
     summary = json.loads(text.strip().splitlines()[-1])
+    assert summary["interrupted"] is True
     ds = LeRobotDataset("local/interrupted", root=root)
     assert 1 <= ds.meta.total_episodes == summary["dataset_episodes"] == summary["episodes"] < 200
+    assert json.loads((root / "collect_runs.json").read_text())[0]["seeds"] == list(range(summary["episodes"]))
     assert len(ds) == ds.meta.total_frames

@@ -5,6 +5,7 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # before lerobot / huggingface_hub read it
 
 import hashlib
+import json
 import shutil
 import signal
 import subprocess
@@ -18,8 +19,9 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 import tasks
-from pipeline.data import (DEFAULT_TASK, IMAGE_KEY, DemoWriter, SchemaMismatchError, environment_state_from_obs,
-                           servo_features, wrist_image_from_obs)
+from pipeline.data import (DEFAULT_TASK, IMAGE_KEY, DatasetDamagedError, DemoWriter, SchemaMismatchError,
+                           SettingsMismatchError, check_dataset, environment_state_from_obs, servo_features,
+                           wrist_image_from_obs)
 
 STEPS = 15
 
@@ -226,3 +228,96 @@ def test_lerobot_dataset_viz_writes_an_rrd(written, tmp_path):
     assert result.returncode == 0, result.stderr[-2000:]
     rrd = out / f"local_{written.name}_episode_0.rrd"
     assert rrd.is_file() and rrd.stat().st_size > 0
+
+
+# ---------------------------------------------------------------------------------- crash safety
+def test_every_episode_has_its_own_closed_files_and_the_root_only_ever_holds_commits(written, episodes, tmp_path):
+    import pyarrow.parquet as pq
+    root = copy_of(written, tmp_path)
+    for directory in ("data", "meta/episodes", "videos/observation.images.wrist"):
+        assert len(list((root / directory).glob("chunk-000/*"))) == 2, directory
+    for path in root.rglob("*.parquet"):
+        pq.read_metadata(path)  # every footer is written
+    with DemoWriter(root, resume=True) as writer:
+        for frame in episodes[0][:4]:
+            writer.add_frame(**frame)
+        assert check_dataset(root).ok and load(root).num_episodes == 2  # frames in flight live in the staging copy
+        assert not (root / "images").exists() and (writer.staging / "images").is_dir()
+        writer.end_episode(seed=7)
+        assert check_dataset(root).ok and load(root).num_episodes == 3
+    assert not writer.staging.exists()
+    assert json.loads((root / "collect_runs.json").read_text())[-1]["seeds"] == [7]
+
+
+def test_overwrite_keeps_the_old_dataset_until_the_first_episode_is_committed(written, episodes, tmp_path):
+    root = copy_of(written, tmp_path)
+    before = tree_digest(root)
+    with pytest.raises(KeyboardInterrupt):
+        with DemoWriter(root, overwrite=True) as writer:
+            writer.add_frame(**episodes[0][0])
+            raise KeyboardInterrupt
+    assert tree_digest(root) == before
+
+
+def test_a_regular_file_as_root_is_refused(tmp_path):
+    root = tmp_path / "file"
+    root.write_text("x")
+    for flags in ({}, {"resume": True}, {"overwrite": True}):
+        with pytest.raises(NotADirectoryError, match="is a file, not a dataset directory"):
+            DemoWriter(root, **flags)
+    assert root.read_text() == "x" and [p.name for p in tmp_path.iterdir()] == ["file"]
+
+
+def test_resume_refuses_other_settings_and_changes_nothing(written, tmp_path):
+    root = copy_of(written, tmp_path)
+    (root / "collect_runs.json").write_text(json.dumps([{"settings": {"matcher": "a", "noise": 0.0}, "seeds": [0, 1],
+                                                         "first_episode": 0}]))
+    before = tree_digest(root)
+    with pytest.raises(SettingsMismatchError, match="noise: dataset 0.0, requested 0.3"):
+        DemoWriter(root, resume=True, settings={"matcher": "a", "noise": 0.3})
+    assert tree_digest(root) == before
+    DemoWriter(root, resume=True, settings={"matcher": "a", "noise": 0.0}).close()
+
+
+def old_writer_damage(root: Path) -> None:
+    """What the old writer left when killed while appending: info.json claiming two more episodes and
+    a data file without its parquet footer."""
+    info = json.loads((root / "meta/info.json").read_text())
+    info.update(total_episodes=info["total_episodes"] + 2, total_frames=info["total_frames"] + 2 * STEPS)
+    (root / "meta/info.json").write_text(json.dumps(info))
+    data = root / "data/chunk-000/file-001.parquet"
+    data.write_bytes(data.read_bytes()[:-200])
+
+
+def test_resume_repairs_a_damaged_dataset_to_its_last_complete_episode(written, episodes, tmp_path):
+    root = copy_of(written, tmp_path)
+    (root / "collect_runs.json").write_text(json.dumps([{"settings": {}, "first_episode": 0, "seeds": [5, 6]}]))
+    old_writer_damage(root)
+    check = check_dataset(root)
+    assert not check.ok and check.complete_episodes == 1 and check.claimed_episodes == 4
+    assert any("data/chunk-000/file-001.parquet: unreadable" in p for p in check.problems)
+    with pytest.raises(Exception):
+        load(root)
+    with DemoWriter(root, resume=True) as writer:
+        assert "kept episodes 0-0" in writer.repair_report and "dropped episodes 1-3" in writer.repair_report
+        assert writer.num_episodes == 1
+        for frame in episodes[1]:
+            writer.add_frame(**frame)
+        writer.end_episode(seed=6)
+    assert check_dataset(root).ok
+    dataset = load(root)
+    assert dataset.num_episodes == 2 and dataset.num_frames == 2 * STEPS
+    np.testing.assert_allclose(dataset[STEPS + 3]["action"].numpy(), episodes[1][3]["action"], atol=1e-6)
+    runs = json.loads((root / "collect_runs.json").read_text())
+    assert [r.get("seeds") for r in runs] == [[5], None, [6]] and runs[1]["dropped_episodes"] == [1, 2, 3]
+    backups = list(tmp_path.glob(".demos.before-repair-*"))
+    assert len(backups) == 1 and (backups[0] / "data/chunk-000/file-001.parquet").exists()
+
+
+def test_resume_refuses_a_dataset_it_cannot_repair(written, tmp_path):
+    root = copy_of(written, tmp_path)
+    (root / "meta/info.json").write_text('{"codebase_version": "v3.0", "fps": 1')  # truncated mid-write
+    before = tree_digest(root)
+    with pytest.raises(DatasetDamagedError, match="meta/info.json is missing or unreadable.*--overwrite"):
+        DemoWriter(root, resume=True)
+    assert tree_digest(root) == before

@@ -1,8 +1,10 @@
 """train_sac end to end at a tiny size: warm start, online episodes, evaluation, plots, resume."""
 
 import csv
+import dataclasses
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -14,7 +16,7 @@ sys.path.insert(0, str(REPO / "scripts"))
 import collect_demos
 
 from pipeline.rl.sac import SACAgent, SACConfig
-from pipeline.rl.train import CHECKPOINT, TrainConfig, train
+from pipeline.rl.train import CHECKPOINT, CheckpointError, ResumeMismatchError, TrainConfig, train
 
 
 def rows(path: Path) -> list[dict]:
@@ -55,3 +57,26 @@ def test_tiny_warm_start_run_writes_logs_plots_and_resumes(tmp_path, demos):
     assert [int(r["episode"]) for r in again] == [1, 2] and again[0] == episode_rows[0]
     agent = SACAgent.load(out / "agent.pt")
     assert agent.counters["updates"] >= int(again[-1]["env_steps"])
+    assert json.loads((out / "config.json").read_text())["resumes"] == [
+        {"online_episodes": 1, "changed": {"online_episodes": [1, 2]}}]
+
+    before = snapshot(out)
+    changed = tiny(out, demos, 3)
+    changed = dataclasses.replace(changed, matcher="pixel_ncc", sac=dataclasses.replace(changed.sac, utd_ratio=2))
+    with pytest.raises(ResumeMismatchError, match=r"matcher: run 'cnn_mobilenet_v2', requested 'pixel_ncc'\n  "
+                                                  r"sac.utd_ratio: run 1, requested 2"):
+        train(changed)
+    assert snapshot(out) == before
+
+    damaged = tmp_path / "damaged"
+    shutil.copytree(out, damaged)
+    data = (damaged / CHECKPOINT).read_bytes()
+    (damaged / CHECKPOINT).write_bytes(data[: len(data) // 2])  # what a kill inside torch.save used to leave
+    before = snapshot(damaged)
+    with pytest.raises(CheckpointError, match="truncated or not a train_sac.py checkpoint"):
+        train(tiny(damaged, demos, 3))
+    assert snapshot(damaged) == before
+
+
+def snapshot(directory: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(directory.iterdir()) if p.is_file()}

@@ -10,7 +10,7 @@ the seeds, not on the number of workers. The parent process alone writes the dat
 
 import multiprocessing as mp
 import signal
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
@@ -29,6 +29,11 @@ class CollectConfig:
     num_distractors: int = 4
     control_mode: str = "pd_tool_vel"
     torch_threads: int = 1
+
+    def data_settings(self) -> dict:
+        """The settings that define what a recorded frame means (every field but the thread count):
+        a resumed collection must use the dataset's (``DemoWriter(settings=...)``)."""
+        return {k: v for k, v in asdict(self).items() if k != "torch_threads"}
 
 
 @dataclass

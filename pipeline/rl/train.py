@@ -15,11 +15,15 @@ The loop, top to bottom (``train``):
    ``final_eval_episodes`` held-out episodes.
 
 Ctrl-C saves a checkpoint at the last finished episode; ``resume`` continues from there with the
-same episode count and seeds.
+same episode count and seeds. The checkpoint is replaced atomically (a SIGKILL leaves the previous
+one) and holds the run's settings: a resume must use the same ones except ``RESUMABLE`` (stated,
+and recorded in ``config.json`` under ``resumes``), otherwise ``ResumeMismatchError``; a checkpoint
+that cannot be read raises ``CheckpointError``. Both are raised before anything is written.
 """
 
 import csv
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,6 +40,16 @@ from pipeline.viz import save_training_plots
 CHECKPOINT = "checkpoint.pt"
 EPISODE_LOG = "train_episodes.csv"
 EVAL_LOG = "eval.csv"
+RESUMABLE = ("online_episodes", "final_eval_episodes")
+"""Settings a resumed run may change (they extend the run or size its final evaluation)."""
+
+
+class CheckpointError(RuntimeError):
+    """``checkpoint.pt`` exists but cannot be read."""
+
+
+class ResumeMismatchError(ValueError):
+    """A resume asked for settings other than the run's."""
 
 
 @dataclass
@@ -59,9 +73,46 @@ class TrainConfig:
     sac: SACConfig = field(default_factory=SACConfig)
 
 
+def run_settings(cfg: TrainConfig) -> dict:
+    """``cfg`` as a flat JSON-like dict (``sac.*`` nested fields, paths absolute), without ``out``."""
+    flat = json.loads(json.dumps(asdict(cfg), default=str))
+    flat.pop("out")
+    if cfg.demos is not None:
+        flat["demos"] = str(Path(cfg.demos).resolve())
+    return {**{k: v for k, v in flat.items() if k != "sac"}, **{f"sac.{k}": v for k, v in flat["sac"].items()}}
+
+
+def load_checkpoint(path: Path) -> dict:
+    try:
+        return torch.load(path, weights_only=False)
+    except Exception as error:  # noqa: BLE001 - a truncated zip, a foreign pickle, ...
+        raise CheckpointError(f"{path} cannot be read ({type(error).__name__}: {error}); it is truncated or not a "
+                              "train_sac.py checkpoint. Nothing was written. Restore it from a copy, or start a new "
+                              "run under another --out.") from error
+
+
+def _resume_changes(cfg: TrainConfig, state: dict) -> dict:
+    """Settings that differ from the checkpoint's run ({name: [run's, requested]}); raises
+    ``ResumeMismatchError`` if any of them is not ``RESUMABLE``."""
+    recorded = state.get("settings")
+    if recorded is None:
+        print(f"resume: {cfg.out / CHECKPOINT} predates recorded settings; they cannot be checked")
+        return {}
+    changes = {k: [recorded.get(k), v] for k, v in run_settings(cfg).items() if recorded.get(k) != v}
+    refused = {k: change for k, change in changes.items() if k not in RESUMABLE}
+    if refused:
+        raise ResumeMismatchError(
+            f"cannot resume {cfg.out}: the run was trained with other settings:\n  "
+            + "\n  ".join(f"{k}: run {old!r}, requested {new!r}" for k, (old, new) in refused.items())
+            + "\nNothing was written. Resume with the run's settings, or start a new run under another --out.")
+    return changes
+
+
 def _save(cfg: TrainConfig, agent: SACAgent, online: ReplayBuffer, logs: dict, generator: torch.Generator):
-    torch.save(dict(agent=agent.state_dict(), online=online.state_dict(), logs=logs,
-                    generator=generator.get_state()), cfg.out / CHECKPOINT)
+    checkpoint = cfg.out / CHECKPOINT
+    torch.save(dict(agent=agent.state_dict(), online=online.state_dict(), logs=logs, settings=run_settings(cfg),
+                    generator=generator.get_state()), checkpoint.with_suffix(".tmp"))
+    os.replace(checkpoint.with_suffix(".tmp"), checkpoint)  # a kill leaves the previous checkpoint whole
     agent.save(cfg.out / "agent.pt")
     for name, rows in ((EPISODE_LOG, logs["episodes"]), (EVAL_LOG, logs["evals"])):
         if rows:
@@ -78,18 +129,22 @@ def _eval_row(env, agent, online_episodes: int, episodes: int) -> dict:
 
 
 def train(cfg: TrainConfig) -> dict:
-    cfg.out.mkdir(parents=True, exist_ok=True)
     checkpoint = cfg.out / CHECKPOINT
+    state = load_checkpoint(checkpoint) if checkpoint.exists() else None
+    changes = _resume_changes(cfg, state) if state is not None else {}
+    cfg.out.mkdir(parents=True, exist_ok=True)
     horizon = {} if cfg.max_episode_steps is None else {"max_episode_steps": cfg.max_episode_steps}
     env = make_servo_env(cfg.matcher, cfg.num_distractors, **horizon)
     sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed,
                            "action_dim": env.unwrapped.single_action_space.shape[0]})
     sac_cfg.obs_dim = 3 + sac_cfg.action_dim
-    if checkpoint.exists():
-        state = torch.load(checkpoint, weights_only=False)
+    if state is not None:
         agent = SACAgent.from_state_dict(state["agent"])
         online = ReplayBuffer.from_state_dict(state["online"])
         logs = state["logs"]
+        if changes:
+            print(f"resume: changed {', '.join(f'{k} {old} -> {new}' for k, (old, new) in changes.items())}")
+            logs.setdefault("resumes", []).append(dict(online_episodes=len(logs["episodes"]), changed=changes))
         generator = torch.Generator().manual_seed(cfg.seed)
         generator.set_state(state["generator"])
     else:
@@ -109,7 +164,8 @@ def train(cfg: TrainConfig) -> dict:
                                      seconds=round(time.perf_counter() - t0, 1))
             agent.save(cfg.out / "agent_bc.pt")  # the BC-only baseline
         sampler = MixedSampler(demos, online, cfg.demo_fraction)
-    (cfg.out / "config.json").write_text(json.dumps(asdict(cfg), default=str, indent=2))
+    (cfg.out / "config.json").write_text(json.dumps(dict(asdict(cfg), resumes=logs.get("resumes", [])),
+                                                    default=str, indent=2))
 
     if not logs["evals"]:
         logs["evals"].append(_eval_row(env, agent, 0, cfg.eval_episodes))
