@@ -1,12 +1,13 @@
 """Fault injection for crash-safe collection: seeded SIGKILLs of collect_demos.py, and a full disk.
 
     python scripts/bench_fault_injection.py --kills 30        # the benchmark (tens of minutes)
-    python scripts/bench_fault_injection.py --kills 2 --episodes 3 --disk-mb 6
+    python scripts/bench_fault_injection.py --kills 2 --episodes 3
 
 A clean collection of ``--episodes`` episodes is the reference. Then, chain after chain, a fresh
-collection into a new root is killed (SIGKILL) after a delay drawn from a seeded generator, the
-killed dataset is checked, a ``--resume`` of it is killed the same way and checked, and a last
-``--resume`` completes it. After every kill:
+collection into a new root is killed (SIGKILL) at a moment drawn from a seeded generator (after
+its m-th commit, m uniform, plus a delay uniform over one episode's duration; m = 0: during start-up
+and the first episode), the killed dataset is checked, a ``--resume`` of it is killed the same way
+and checked, and a last ``--resume`` completes it. After every kill:
 
 - the dataset loads with ``LeRobotDataset`` (its last frame decodes) and ``check_dataset`` finds
   nothing wrong, or, when no episode was committed yet, there is no dataset;
@@ -14,11 +15,11 @@ killed dataset is checked, a ``--resume`` of it is killed the same way and check
   collector runs; every read must parse) and every one of them is identical to the clean run's;
 
 and the completed dataset is identical to the clean one: every data, video and metadata file
-byte for byte, ``stats.json`` value for value and the run log's seeds. The full-disk case records
-into a ``--disk-mb`` tmpfs mounted in a private mount namespace (``unshare``; skipped where that is
-not allowed), checks the dataset left when the disk filled, and completes it with ``--resume`` on
-the normal disk. Collectors run as children of a forkserver that has imported the collector
-already, so that a kill does not pay for the imports again.
+byte for byte, ``stats.json`` value for value and the run log's seeds. The full-disk case
+(``full_disk_case``) fills a ``--disk-mb`` tmpfs mounted in a private mount namespace (``unshare``;
+skipped where that is not allowed) during a ``--resume``, checks what is left, and completes it.
+Collectors run as children of a forkserver that has imported the collector already, so that a
+kill does not pay for the imports again.
 
 Last printed line: ``{"kills": N, "loadable": N, "episodes_lost": 0, ...}``.
 """
@@ -31,6 +32,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -47,7 +49,8 @@ def parse_args(argv=None):
     parser.add_argument("--kills", type=int, default=30, help="SIGKILLs in all (half of fresh runs, half of resumes)")
     parser.add_argument("--episodes", type=int, default=4, help="episodes each dataset is completed to")
     parser.add_argument("--seed", type=int, default=0, help="seed of the kill delays (and of the first episode)")
-    parser.add_argument("--disk-mb", type=float, default=6.0, help="size of the full-disk tmpfs (0: skip that case)")
+    parser.add_argument("--disk-mb", type=float, default=16.0, help="size of the full-disk tmpfs (0: skip that case)")
+    parser.add_argument("--jobs", type=int, default=1, help="chains run at the same time")
     parser.add_argument("--work", type=Path, default=None, help="scratch directory (default: a temporary one)")
     parser.add_argument("--collect-args", default="--matcher pixel_ncc --num-distractors 0",
                         help="extra collect_demos.py flags (cheap settings keep each run short)")
@@ -73,28 +76,32 @@ def _committed(root: Path) -> int:
     return json.loads(text)["total_episodes"]
 
 
-def run_collector(ctx, argv: list[str], root: Path, log: Path, kill_after: float | None) -> dict:
-    """Run one collection; SIGKILL it after ``kill_after`` s (None: let it finish). Returns what was
-    seen: the exit code, whether it was killed, the most episodes seen committed, torn reads."""
+def run_collector(ctx, argv: list[str], root: Path, log: Path, kill: tuple[int, float] | None) -> dict:
+    """Run one collection. ``kill = (m, delay)``: SIGKILL it ``delay`` s after it committed its m-th
+    episode (m = 0: after its start); None: let it finish. Returns the exit code, whether it was
+    killed, the most episodes seen committed, the torn ``info.json`` reads and timings."""
     process = ctx.Process(target=_collect, args=(argv, str(log)))
     start = time.perf_counter()
     process.start()
-    seen, torn, first_commit = _committed(root), 0, None
-    killed = False
+    initial = seen = _committed(root)
+    torn, first_commit, killed = 0, None, False
+    armed = start if kill is not None and kill[0] == 0 else None
     while process.is_alive():
-        elapsed = time.perf_counter() - start
-        if kill_after is not None and elapsed >= kill_after:
+        now = time.perf_counter()
+        if armed is not None and now - armed >= kill[1]:
             process.kill()
             killed = True
             break
         try:
-            now = _committed(root)
+            committed = _committed(root)
         except (ValueError, KeyError):
             torn += 1
         else:
-            if now > seen and first_commit is None:
-                first_commit = elapsed
-            seen = max(seen, now)
+            if committed > seen:
+                first_commit = first_commit or now - start
+                seen = committed
+                if kill is not None and armed is None and seen - initial >= kill[0]:
+                    armed = now
         time.sleep(POLL_S)
     process.join()
     return dict(exitcode=process.exitcode, killed=killed, seen=seen, torn=torn, first_commit=first_commit,
@@ -157,35 +164,59 @@ def check_after_fault(root: Path, clean: Path, seen: int) -> dict:
 
 
 # ---------------------------------------------------------------------------------- the cases
-def kill_chains(ctx, args, work: Path, clean: Path, timing: dict, rng: np.random.Generator) -> dict:
+def kill_chains(ctx, args, work: Path, clean: Path, timing: dict) -> dict:
+    """Chains of (fresh run killed, resume killed, resume to completion) until ``args.kills`` kills,
+    ``args.jobs`` chains at a time; chain i draws its delays from ``default_rng([seed, i])``."""
     base = ["--seed", str(args.seed), *args.collect_args.split()]
     per_episode = (timing["seconds"] - timing["first_commit"]) / max(1, args.episodes - 1)
-    kills, results, chains = 0, [], []
-    while kills < args.kills:
-        root = work / f"chain{len(chains):02d}"
-        for stage in range(2):
+    lock, results, chains, reserved = threading.Lock(), [], [], [0]
+
+    def chain(index: int) -> None:
+        rng, root = np.random.default_rng([args.seed, index]), work / f"chain{index:02d}"
+        for _ in range(2):
             have = _committed(root)
-            if have >= args.episodes or kills >= args.kills:
-                break
+            with lock:
+                if have >= args.episodes or reserved[0] >= args.kills:
+                    break
+                reserved[0] += 1
             fresh = not root.exists()
-            # startup (until the first commit) plus the episodes still to record, and a margin
-            window = timing["first_commit"] + (args.episodes - have) * per_episode
-            delay = float(rng.uniform(0.3 * timing["first_commit"], 1.05 * window))
+            # after m of the episodes still to record: during start-up and the first episode (m = 0),
+            # or at any moment of the episode after the m-th commit
+            m = int(rng.integers(0, args.episodes - have))
+            delay = float(rng.uniform(0.2, 1.0) * timing["first_commit"] if m == 0 else rng.uniform(0, per_episode))
             argv = [*base, "--root", str(root), "--episodes", str(args.episodes - have), *([] if fresh else ["--resume"])]
-            seen = run_collector(ctx, argv, root, work / f"{root.name}.log", delay)
-            if not seen["killed"]:
-                continue  # it finished before the kill: no fault injected
-            kills += 1
-            result = dict(check_after_fault(root, clean, seen["seen"]), fresh=fresh, delay=round(delay, 2),
-                          seen=seen["seen"], torn=seen["torn"])
-            results.append(result)
-            print(f"kill {kills}/{args.kills} ({'fresh' if fresh else 'resumed'} run, after {delay:.1f} s): "
-                  f"{result}", file=sys.stderr)
-        completed = complete(ctx, base, root, work, args.episodes)
-        chains.append(completed and same_dataset(root, clean))
-        print(f"chain {len(chains)}: completed by --resume, identical to the clean run: {chains[-1]}", file=sys.stderr)
+            seen = run_collector(ctx, argv, root, work / f"{root.name}.log", (m, delay))
+            if not seen["killed"]:  # it finished before the kill: no fault injected
+                with lock:
+                    reserved[0] -= 1
+                continue
+            result = dict(check_after_fault(root, clean, seen["seen"]), fresh=fresh, after_commits=m,
+                          delay=round(delay, 2), seen=seen["seen"], torn=seen["torn"])
+            with lock:
+                results.append(result)
+                print(f"kill {len(results)}/{args.kills} (chain {index}, {'fresh' if fresh else 'resumed'} run, "
+                      f"{delay:.1f} s after its commit {m}): {result}", file=sys.stderr)
+        identical = complete(ctx, base, root, work, args.episodes) and same_dataset(root, clean)
+        with lock:
+            chains.append(identical)
+            print(f"chain {index}: completed by --resume, identical to the clean run: {identical}", file=sys.stderr)
         shutil.rmtree(root, ignore_errors=True)
-    return dict(kills=kills, fresh_kills=sum(r["fresh"] for r in results),
+
+    def worker(first: int) -> None:
+        index = first
+        while True:
+            with lock:
+                if reserved[0] >= args.kills:
+                    return
+            chain(index)
+            index += args.jobs
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(args.jobs)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return dict(kills=len(results), fresh_kills=sum(r["fresh"] for r in results),
                 resumed_kills=sum(not r["fresh"] for r in results),
                 loadable=sum(r["loadable"] for r in results), episodes_lost=sum(r["lost"] for r in results),
                 identical_after_kill=sum(r["identical"] for r in results),
@@ -213,30 +244,44 @@ def mount_namespace_prefix() -> list[str] | None:
     return None
 
 
-def full_disk_case(ctx, args, work: Path, clean: Path) -> dict:
-    """Record into a small tmpfs until it is full, check what is left, complete it on the normal disk."""
+def full_disk_case(ctx, args, work: Path, clean: Path, rng: np.random.Generator) -> dict:
+    """A ``--resume`` that fills a small disk: a ``--disk-mb`` tmpfs, mounted in a private mount namespace
+    and reached through ``/proc/<pid>/root``, holds a 1-episode dataset and a filler file that leaves
+    a seeded 0.05-2 MB free; the resume must fail with a clear error and leave the dataset whole;
+    with the filler removed, a further resume completes it."""
     prefix = mount_namespace_prefix()
     if prefix is None:
         return dict(skipped="cannot mount a tmpfs here (no unshare / mount permission)")
-    mount, saved = work / "small_disk", work / "disk_full"
+    mount = work / "small_disk"
     mount.mkdir()
-    collect = [sys.executable, str(REPO / "scripts" / "collect_demos.py"), "--seed", str(args.seed),
-               *args.collect_args.split(), "--episodes", str(args.episodes), "--root", str(mount / saved.name)]
-    script = (f'mount -t tmpfs -o size={int(args.disk_mb * 1024)}k tmpfs "{mount}" || exit 97; '
-              f'{" ".join(collect)}; code=$?; cp -a "{mount / saved.name}" "{saved}" 2>/dev/null; exit $code')
-    result = subprocess.run([*prefix, "sh", "-c", script], capture_output=True, text=True, cwd=REPO,
-                            env={**os.environ, "PYTHONPATH": str(REPO)})
-    if result.returncode == 97:
-        return dict(skipped="mounting the tmpfs failed")
-    lines = result.stdout.strip().splitlines()
-    summary = json.loads(lines[-1]) if lines else {}
-    committed = summary.get("dataset_episodes", 0)
-    check = check_after_fault(saved, clean, committed)
-    completed = complete(ctx, ["--seed", str(args.seed), *args.collect_args.split()], saved, work, args.episodes)
-    return dict(disk_mb=args.disk_mb, exitcode=result.returncode, error=summary.get("error"),
-                committed=committed, loadable=check["loadable"], episodes_lost=check["lost"],
-                identical_after_fault=check["identical"],
-                completed_identical=completed and same_dataset(saved, clean))
+    holder = subprocess.Popen([*prefix, "sh", "-c", f'mount -t tmpfs -o size={int(args.disk_mb * 1024)}k tmpfs '
+                               f'"{mount}" && echo mounted && exec sleep 3600'], stdout=subprocess.PIPE, text=True)
+    try:
+        if holder.stdout.readline().strip() != "mounted":
+            return dict(skipped="mounting the tmpfs failed")
+        disk = Path(f"/proc/{holder.pid}/root") / mount.relative_to("/")
+        root, base = disk / "demos", ["--seed", str(args.seed), *args.collect_args.split()]
+        if run_collector(ctx, [*base, "--root", str(root), "--episodes", "1"], root, work / "disk.log", None)["exitcode"]:
+            raise RuntimeError(f"the first episode on the small disk failed: see {work / 'disk.log'}")
+        free = os.statvfs(disk).f_bavail * os.statvfs(disk).f_frsize
+        headroom = int(rng.uniform(0.05, 2.0) * 2**20)
+        with open(disk / "filler", "wb") as filler:
+            filler.write(b"\0" * max(0, free - headroom))
+        seen = run_collector(ctx, [*base, "--root", str(root), "--episodes", str(args.episodes - 1), "--resume"], root,
+                             work / "disk.log", None)
+        lines = (work / "disk.log").read_text().strip().splitlines()
+        error = next((json.loads(line)["error"] for line in reversed(lines) if line.startswith("{")), None)
+        refused = next((line for line in reversed(lines) if line.startswith("collect_demos: ")), None)
+        check = check_after_fault(root, clean, max(1, seen["seen"]))
+        (disk / "filler").unlink()
+        completed = complete(ctx, base, root, work, args.episodes)
+        return dict(disk_mb=args.disk_mb, free_kb=headroom // 1024, exitcode=seen["exitcode"], error=error or refused,
+                    committed=check["episodes"], loadable=check["loadable"], episodes_lost=check["lost"],
+                    identical_after_fault=check["identical"],
+                    completed_identical=completed and same_dataset(root, clean))
+    finally:
+        holder.kill()
+        holder.wait()
 
 
 def run(args) -> dict:
@@ -251,9 +296,10 @@ def run(args) -> dict:
                                  "--episodes", str(args.episodes)], clean, work / "clean.log", None)
     if timing["exitcode"] != 0 or timing["first_commit"] is None:
         raise RuntimeError(f"the clean collection failed: see {work / 'clean.log'}")
-    rng = np.random.default_rng(args.seed)
-    summary = kill_chains(ctx, args, work, clean, timing, rng)
-    summary["disk_full"] = full_disk_case(ctx, args, work, clean) if args.disk_mb > 0 else dict(skipped="--disk-mb 0")
+    summary = kill_chains(ctx, args, work, clean, timing)
+    summary["disk_full"] = (full_disk_case(ctx, args, work, clean, np.random.default_rng([args.seed, 10**6]))
+                            if args.disk_mb > 0
+                            else dict(skipped="--disk-mb 0"))
     summary |= dict(episodes=args.episodes, clean_run_s=round(timing["seconds"], 1),
                     seconds=round(time.perf_counter() - start, 1), work=str(work))
     return summary
