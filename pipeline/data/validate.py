@@ -61,6 +61,8 @@ class DatasetCheck:
         return self.fatal is None and not self.problems
 
     def describe(self) -> str:
+        if self.ok:
+            return f"{self.root}: consistent, {self.complete_episodes} episodes, {self.complete_frames} frames"
         lines = ([self.fatal] if self.fatal else []) + self.problems
         return "\n  ".join([f"{self.root}:"] + lines)
 
