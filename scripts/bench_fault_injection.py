@@ -51,6 +51,8 @@ def parse_args(argv=None):
     parser.add_argument("--seed", type=int, default=0, help="seed of the kill delays (and of the first episode)")
     parser.add_argument("--disk-mb", type=float, default=16.0, help="size of the full-disk tmpfs (0: skip that case)")
     parser.add_argument("--jobs", type=int, default=1, help="chains run at the same time")
+    parser.add_argument("--minutes", type=float, default=None,
+                        help="start no new chain after this many minutes (the summary then has fewer kills)")
     parser.add_argument("--work", type=Path, default=None, help="scratch directory (default: a temporary one)")
     parser.add_argument("--collect-args", default="--matcher pixel_ncc --num-distractors 0",
                         help="extra collect_demos.py flags (cheap settings keep each run short)")
@@ -202,9 +204,11 @@ def kill_chains(ctx, args, work: Path, clean: Path, timing: dict) -> dict:
             print(f"chain {index}: completed by --resume, identical to the clean run: {identical}", file=sys.stderr)
         shutil.rmtree(root, ignore_errors=True)
 
+    deadline = time.perf_counter() + 60 * args.minutes if args.minutes else float("inf")
+
     def worker(first: int) -> None:
         index = first
-        while True:
+        while time.perf_counter() < deadline:
             with lock:
                 if reserved[0] >= args.kills:
                     return
