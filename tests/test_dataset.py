@@ -321,3 +321,33 @@ def test_resume_refuses_a_dataset_it_cannot_repair(written, tmp_path):
     with pytest.raises(DatasetDamagedError, match="meta/info.json is missing or unreadable.*--overwrite"):
         DemoWriter(root, resume=True)
     assert tree_digest(root) == before
+
+
+def test_repair_filters_a_legacy_file_that_mixes_kept_and_lost_episodes(episodes, tmp_path):
+    """A dataset in lerobot's own layout (all episodes in one data file) whose last episode's metadata
+    row was lost (buffered when the writer died): the data file is filtered to the complete episodes."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+    root = tmp_path / "legacy"
+    dataset = LeRobotDataset.create("local/legacy", fps=10, features=servo_features(2), root=root, use_videos=True)
+    for frames in (*episodes, episodes[0]):
+        for frame in frames:
+            dataset.add_frame({IMAGE_KEY: frame["image"], "observation.state": frame["state"].astype(np.float32),
+                               "observation.environment_state": frame["environment_state"],
+                               "action": frame["action"], "next.reward": np.array([frame["reward"]], np.float32),
+                               "next.done": np.array([frame["done"]]), "next.truncated": np.array([frame["truncated"]]),
+                               "next.success": np.array([frame["success"]]), "task": DEFAULT_TASK})
+        dataset.save_episode()
+    dataset.finalize()
+    assert len(list(root.glob("data/*/*.parquet"))) == 1
+    meta = next(root.glob("meta/episodes/*/*.parquet"))
+    table = pq.read_table(meta)
+    pq.write_table(table.filter(pc.less(table["episode_index"], 2)), meta)
+    check = check_dataset(root)
+    assert check.complete_episodes == 2 and any("frames of incomplete episodes 2" in p for p in check.problems)
+    with DemoWriter(root, resume=True) as writer:
+        assert writer.num_episodes == 2 and "dropped episodes 2" in writer.repair_report
+    assert check_dataset(root).ok
+    repaired = load(root)
+    assert repaired.num_episodes == 2 and repaired.num_frames == 2 * STEPS
+    np.testing.assert_allclose(repaired[2 * STEPS - 1]["action"].numpy(), episodes[1][-1]["action"], atol=1e-6)
