@@ -15,6 +15,7 @@ options={"env_idx": [...]})`` (``pipeline.rollout.run_episodes`` does).
   the matcher then runs batched on the GPU.
 """
 
+import signal
 from functools import partial
 from typing import Any
 
@@ -75,6 +76,8 @@ class _UnbatchedServoEnv(CPUGymWrapper):
 
 
 def _make_worker_env(kwargs: dict) -> _UnbatchedServoEnv:
+    # Ctrl-C reaches the whole process group: the parent alone decides what to stop and when.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)  # one core per worker: the workers are the parallelism
     return _UnbatchedServoEnv(_wrapped_task(num_envs=1, sim_backend="physx_cpu", **kwargs))
 

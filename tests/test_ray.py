@@ -79,9 +79,9 @@ def test_a_dead_worker_keeps_finished_episodes_and_resume_completes(tmp_path):
 
     killer = threading.Thread(target=kill_a_worker_after_the_first_episode, daemon=True)
     killer.start()
-    with pytest.raises(SystemExit, match="--resume"):
-        collect_demos.main(["--episodes", "4", "--root", str(broken), "--seed", "20", "--ray", "--num-envs", "2"])
+    summary = collect_demos.main(["--episodes", "4", "--root", str(broken), "--seed", "20", "--ray", "--num-envs", "2"])
     killer.join(timeout=60)
+    assert summary["error"].startswith("WorkerDied") and collect_demos.exit_status(summary) == 1
     kept = LeRobotDataset("local/broken", root=broken)
     assert 1 <= kept.meta.total_episodes < 4 and len(kept) == kept.meta.total_frames
     collect_demos.main(["--episodes", str(4 - kept.meta.total_episodes), "--root", str(broken), "--seed", "20",

@@ -8,7 +8,7 @@ episodes are yielded in seed order and each depends only on its seed, so a datas
 on the seeds, not on the number of envs. The caller alone writes the dataset.
 """
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from functools import partial
 from typing import Iterator, Literal
 
@@ -38,6 +38,11 @@ class CollectConfig:
     """Distractor objects per scene."""
     control_mode: Literal["pd_tool_vel", "pd_tool_vel_z"] = "pd_tool_vel"
     """``pd_tool_vel`` (v_x, v_y) or ``pd_tool_vel_z`` (v_x, v_y, v_z)."""
+
+    def data_settings(self) -> dict:
+        """The settings that define what a recorded frame means (all of them): a resumed collection
+        must use the dataset's (``DemoWriter(settings=...)``)."""
+        return asdict(self)
 
 
 class DartExpert:
