@@ -54,7 +54,7 @@ the episode then terminates (so "the last 10 steps of the episode" are the held 
   held for SUCCESS_HOLD_STEPS steps. ``info["height_error"]`` is camera z - goal z (m, every variant).
 """
 
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -74,11 +74,19 @@ from tasks.textures import render_textures, texture_bank
 from tasks.ur5e import (CAMERA_OPTICAL_LINK, HOME_QPOS, WRIST_CAMERA_FOV, WRIST_CAMERA_SIZE, WRIST_CAMERA_UID,
                         UR5eWristCam, camera_height_qpos)
 
+VARIANTS = ("default", "realistic")
+"""Task conditions selectable with ``gym.make(ENV_ID, variant=...)`` (design.md "Task variants")."""
+Variant = Literal[VARIANTS]
+"""A variant name, as a type (command lines list the choices)."""
 OBJECT_KINDS = ("box", "sphere", "cylinder", "capsule")
 TEMPLATE_SIZE = 32
-VARIANTS = ("default", "realistic")
 CONTROL_MODES = {"default": "pd_tool_vel", "realistic": "pd_tool_vel_z"}
 """The action space of each variant: (v_x, v_y), or (v_x, v_y, v_z) where the start height varies."""
+
+
+def wrist_rgb(obs: dict) -> torch.Tensor:
+    """(N, H, W, 3) uint8 wrist-camera images of a (batched) task observation."""
+    return obs["sensor_data"][WRIST_CAMERA_UID]["rgb"]
 
 
 def camera_intrinsics(size: int = WRIST_CAMERA_SIZE, fov: float = WRIST_CAMERA_FOV) -> np.ndarray:
