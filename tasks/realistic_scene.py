@@ -1,8 +1,9 @@
 """Geometry and materials of the ``realistic`` scenes of UR5eVisualServo-v1 (textured table,
 textured primitives and cards, clutter); the task (tasks/visual_servo.py) decides where they go.
 
-A SAPIEN material's ``base_color_texture`` is multiplied by its ``base_color`` (the tint) and
-mapped through the shape's UV coordinates. SAPIEN's built-in box, sphere and capsule meshes carry
+A SAPIEN material with a ``base_color_texture`` takes its albedo from that texture alone, mapped
+through the shape's UV coordinates (its ``base_color`` is ignored, see SAPIEN's
+``vulkan_shader/default/gbuffer.frag``), so tints are baked into the texture (``tasks/textures.py``). SAPIEN's built-in box, sphere and capsule meshes carry
 UVs (each box face shows the whole texture); its cylinder mesh does not, so textured cylinders and
 the table top are triangle meshes built here (``RenderShapeTriangleMesh`` with UVs, attached in a
 ``RenderBodyComponent`` the way ManiSkill's ground is, ``mani_skill/utils/building/ground.py``).
@@ -18,9 +19,9 @@ default scenes' primitives, ``card`` a flat textured card lying on the table."""
 CARD_HALF_THICKNESS = 0.0008
 
 
-def textured_material(texture, tint) -> sapien.render.RenderMaterial:
-    """Matte material showing ``texture`` (a ``RenderTexture2D``) multiplied by the RGB ``tint``."""
-    material = sapien.render.RenderMaterial(base_color=[*tint, 1.0], roughness=0.8)
+def textured_material(texture) -> sapien.render.RenderMaterial:
+    """Matte material showing ``texture`` (a ``RenderTexture2D``)."""
+    material = sapien.render.RenderMaterial(roughness=0.8)
     material.base_color_texture = texture
     return material
 

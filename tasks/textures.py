@@ -16,10 +16,9 @@ being a copy. Grey photographs are painted with a saturated colour by the scene 
 would leave them as grey as the brick, gravel and grass table tops).
 
 ``texture_bank()`` builds one fixed, seeded set of images per process (``BANK_SEED``): episodes
-choose among them, so per-episode scene randomness stays in the task's RNG and no texture is
-generated or uploaded at reset. ``render_textures()`` wraps the bank in SAPIEN
-``RenderTexture2D`` objects (sRGB, mipmapped; the table's mirrored so its repeats have no seams),
-created once per process after the renderer is up.
+choose among them (and a tint), so per-episode scene randomness stays in the task's RNG and no
+texture is generated at reset. ``render_texture()`` uploads one tinted image as a SAPIEN
+``RenderTexture2D`` (about ten per scene, at reconfiguration).
 """
 
 from dataclasses import dataclass
@@ -146,18 +145,14 @@ def texture_bank() -> TextureBank:
     return TextureBank(tuple(object_images), tuple(object_families), grey, tuple(table_images), tuple(table_families))
 
 
-@lru_cache(maxsize=1)
-def render_textures() -> tuple[tuple, tuple]:
-    """(object textures, table textures) of ``texture_bank()`` as SAPIEN ``RenderTexture2D``
-    (sRGB colour, repeat addressing, mipmapped so distant texture does not alias)."""
+def render_texture(image: np.ndarray, tint, address_mode: str = "repeat", mipmap_levels: int = 5):
+    """SAPIEN ``RenderTexture2D`` (sRGB colour, mipmapped so distant texture does not alias) of
+    ``image`` (HxWx3 uint8) multiplied by the RGB ``tint`` in [0, 1]. SAPIEN's shaders take the albedo
+    from the texture alone when a material has one (its ``base_color`` is then ignored), so a tint
+    has to be baked into the pixels."""
     import sapien
 
-    def upload(image: np.ndarray, levels: int, address_mode: str):
-        rgba = np.concatenate([image, np.full(image.shape[:2] + (1,), 255, np.uint8)], -1)
-        return sapien.render.RenderTexture2D(rgba, "R8G8B8A8Unorm", mipmap_levels=levels, address_mode=address_mode,
-                                             srgb=True)
-
-    bank = texture_bank()
-    # The table repeats its texture: mirrored repeats have no seams.
-    return (tuple(upload(im, 5, "repeat") for im in bank.object_images),
-            tuple(upload(im, 7, "mirror") for im in bank.table_images))
+    rgb = np.round(image.astype(np.float32) * np.asarray(tint, np.float32)).clip(0, 255).astype(np.uint8)
+    rgba = np.concatenate([rgb, np.full(rgb.shape[:2] + (1,), 255, np.uint8)], -1)
+    return sapien.render.RenderTexture2D(rgba, "R8G8B8A8Unorm", mipmap_levels=mipmap_levels,
+                                         address_mode=address_mode, srgb=True)

@@ -70,7 +70,7 @@ from mani_skill.utils.structs import Actor, Pose
 from mani_skill.utils.structs.types import SimConfig
 
 from tasks import realistic_scene as rs
-from tasks.textures import render_textures, texture_bank
+from tasks.textures import render_texture, texture_bank
 from tasks.ur5e import (CAMERA_OPTICAL_LINK, HOME_QPOS, WRIST_CAMERA_FOV, WRIST_CAMERA_SIZE, WRIST_CAMERA_UID,
                         UR5eWristCam, camera_height_qpos)
 
@@ -139,6 +139,8 @@ class UR5eVisualServoEnv(BaseEnv):
     WORKSPACE_HIGH = (0.75, 0.35, 0.55)
     """Box (m, base frame) the camera must stay in."""
     TABLE_COLOUR = (0.78, 0.76, 0.72)
+    TABLE_CENTRE = (0.45, 0.0, 0.0)
+    """Centre (m) of the realistic scenes' table top (default scenes: the same table, as a box below z = 0)."""
     NOMINAL_LIGHT = dict(azimuth=0.8, elevation=np.deg2rad(70.0), brightness=1.0, diffuse=0.7)
     ELEVATION_RANGE = (np.deg2rad(35.0), np.deg2rad(90.0))
     BRIGHTNESS_RANGE = (0.5, 1.5)
@@ -264,16 +266,20 @@ class UR5eVisualServoEnv(BaseEnv):
 
     def _load_realistic_scene(self, rng: BatchedRNG):
         """Textured table, textured objects (target first) and clutter strips (see the module docstring)."""
-        object_textures, table_textures = render_textures()
         bank = texture_bank()
-        n_obj, n_tex = 1 + self.num_distractors, len(object_textures)
-        for i, r in enumerate(rng.rngs):
-            material = rs.textured_material(table_textures[r.randint(len(table_textures))], 1 - r.uniform(0, 0.45, 3))
-            shape = rs.table_top_mesh(0.6, r.uniform(*self.TABLE_TILE_RANGE), r.uniform(0, 1, 2), material)
+        n_obj, n_tex = 1 + self.num_distractors, len(bank.object_images)
+        tables = []
+        for i, r in enumerate(rng.rngs):  # mirrored repeats: the table texture has no seams
+            texture = render_texture(bank.table_images[r.randint(len(bank.table_images))], 1 - r.uniform(0, 0.45, 3),
+                                     address_mode="mirror", mipmap_levels=7)
+            shape = rs.table_top_mesh(0.6, r.uniform(*self.TABLE_TILE_RANGE), r.uniform(0, 1, 2),
+                                      rs.textured_material(texture))
             builder = self.scene.create_actor_builder()
             builder.set_scene_idxs([i])
-            builder.initial_pose = sapien.Pose(p=[0.45, 0.0, 0.0])
-            rs.attach_shape(builder.build_static(name=f"table_env_{i}"), shape)
+            builder.initial_pose = sapien.Pose(p=self.TABLE_CENTRE)
+            tables.append(builder.build_kinematic(name=f"table_env_{i}"))
+            rs.attach_shape(tables[-1], shape)
+        self.table = Actor.merge(tables, name="table")
 
         kinds = rng.randint(0, len(rs.REALISTIC_KINDS), size=n_obj)
         sizes = rng.uniform(0.0, 1.0, size=(n_obj, 3))
@@ -293,7 +299,7 @@ class UR5eVisualServoEnv(BaseEnv):
                 kind = rs.REALISTIC_KINDS[kinds[i, j]]
                 dims = rs.object_dimensions(kind, sizes[i, j])
                 rest_z[i, j], footprint[i, j] = rs.rest_height(kind, dims), rs.footprint_radius(kind, dims)
-                per_env.append(self._build_textured(kind, dims, object_textures[textures[i, j]], tints[i, j], i,
+                per_env.append(self._build_textured(kind, dims, bank.object_images[textures[i, j]], tints[i, j], i,
                                                     f"object_{j}_env_{i}", z=0.5 + 0.1 * j))
             self.objects.append(Actor.merge(per_env, name="target" if j == 0 else f"distractor_{j - 1}"))
         self.target = self.objects[0]
@@ -305,7 +311,7 @@ class UR5eVisualServoEnv(BaseEnv):
         self.clutter = []
         for k in range(self.num_clutter):
             per_env = [self._build_textured("card", dict(half_size=[*clutter_half[i, k], rs.CARD_HALF_THICKNESS]),
-                                            object_textures[clutter_textures[i, k]], clutter_tints[i, k], i,
+                                            bank.object_images[clutter_textures[i, k]], clutter_tints[i, k], i,
                                             f"clutter_{k}_env_{i}", z=-1.0 - 0.1 * k)
                        for i in range(self.num_envs)]
             self.clutter.append(Actor.merge(per_env, name=f"clutter_{k}"))
@@ -325,10 +331,11 @@ class UR5eVisualServoEnv(BaseEnv):
         grey = np.asarray(texture_bank().object_grey)[textures]
         return np.where(grey[..., None], paint, mild)
 
-    def _build_textured(self, kind: str, dims: dict, texture, tint, env: int, name: str, z: float) -> Actor:
-        """One kinematic textured object of ``kind`` in sub-scene ``env`` (parked at height z)."""
+    def _build_textured(self, kind: str, dims: dict, image: np.ndarray, tint, env: int, name: str, z: float) -> Actor:
+        """One kinematic object of ``kind`` in sub-scene ``env`` (parked at height z) showing ``image``
+        (HxWx3 uint8) tinted by ``tint``."""
         builder = self.scene.create_actor_builder()
-        material = rs.textured_material(texture, tint)
+        material = rs.textured_material(render_texture(image, tint))
         mesh = rs.add_object_visual(builder, kind, dims, material)
         builder.set_scene_idxs([env])
         builder.initial_pose = sapien.Pose(p=[0.45, 0.0, z])
@@ -397,6 +404,7 @@ class UR5eVisualServoEnv(BaseEnv):
         shift = torch.as_tensor(home_xy, device=self.device).float() - xy_t[:, :1]
         self._place_objects(env_idx, xy_t + shift, quat)
         self._hide_clutter(env_idx)
+        self._place_table(env_idx, shift[:, 0])
         nominal = self.NOMINAL_LIGHT
         self._set_lighting(env_idx, np.tile([nominal["azimuth"], nominal["elevation"], nominal["brightness"],
                                              nominal["diffuse"]], (b, 1)))
@@ -408,6 +416,7 @@ class UR5eVisualServoEnv(BaseEnv):
 
         # Servo phase: objects at their sampled places, randomised lighting.
         self._place_objects(env_idx, xy_t, quat)
+        self._place_table(env_idx, torch.zeros_like(shift[:, 0]))
         params = np.stack([rng.uniform(0, 2 * np.pi), rng.uniform(*self.ELEVATION_RANGE),
                            rng.uniform(*self.BRIGHTNESS_RANGE), rng.uniform(*self.DIFFUSE_RANGE)], -1)
         self._set_lighting(env_idx, params)
@@ -446,6 +455,18 @@ class UR5eVisualServoEnv(BaseEnv):
         self.agent.robot.set_qpos(common.to_tensor(qpos, device=self.device).float())
         self.agent.robot.set_qvel(torch.zeros(len(qpos), 6, device=self.device))
         self.agent.controller.reset()
+        if self.gpu_sim_enabled:
+            self._gpu_sync()
+
+    def _place_table(self, env_idx: torch.Tensor, shift: torch.Tensor):
+        """Realistic scenes: translate the textured table by ``shift`` (len(env_idx), 2) m, so the
+        template phase moves the whole scene rigidly (a textured table is not translation invariant);
+        the default scenes' uniform table never moves."""
+        if self.variant == "default":
+            return
+        p = torch.tensor(self.TABLE_CENTRE, device=self.device).repeat(len(env_idx), 1)
+        p[:, :2] += shift
+        self.table.set_pose(Pose.create_from_pq(p))
         if self.gpu_sim_enabled:
             self._gpu_sync()
 

@@ -94,7 +94,7 @@ def test_table_and_objects_are_textured(env):
     obs, _ = env.reset(seed=3)
     rgb = obs["sensor_data"]["wrist"]["rgb"][0].numpy().astype(np.float64)
     seg = obs["sensor_data"]["wrist"]["segmentation"][0, ..., 0].numpy()
-    table = seg == int(env.unwrapped.scene.actors["table_env_0"].per_scene_id[0])
+    table = seg == int(env.unwrapped.table.per_scene_id[0])
     assert table.mean() > 0.5
     gray = rgb.mean(-1)
     local = np.abs(np.diff(gray, axis=1))[table[:, 1:] & table[:, :-1]]
@@ -146,3 +146,37 @@ def test_realistic_without_clutter_or_distractors():
         assert obs["sensor_data"]["wrist"]["rgb"].shape == (1, 256, 256, 3)
     finally:
         env.close()
+
+
+def test_grey_photographs_are_painted_and_the_template_phase_moves_the_table(env):
+    """Tints reach the pixels (SAPIEN ignores a textured material's base colour), and the goal image
+    is the view from the goal pose: re-rendering with the camera moved there instead of the scene
+    gives the same picture around the target."""
+    from tasks.textures import texture_bank
+    grey = np.asarray(texture_bank().object_grey)
+    for seed in range(40):
+        obs, _ = env.reset(seed=seed)
+        if grey[int(obs["extra"]["object_textures"][0, 0])]:
+            break
+    template = obs["extra"]["template"][0].numpy().astype(np.float64)
+    centre = template[12:20, 12:20].reshape(-1, 3)
+    assert np.ptp(centre.mean(0)) > 15, "a painted grey photograph is coloured, not grey"
+    task = env.unwrapped
+    goal = obs["extra"]["goal_camera_pose"]
+    robot = task.agent.robot
+    for _ in range(60):  # servo the camera itself to the goal pose (true error and height)
+        xy = torch.clamp(10 * obs["extra"]["true_error"], -1, 1)
+        vz = torch.clamp(30 * obs["extra"]["height_error"][:, None], -1, 1)
+        obs, _, terminated, *_ = env.step(torch.cat([xy, vz], -1))
+        if bool(terminated[0]):
+            break
+    assert float(torch.linalg.norm(obs["extra"]["camera_pose"][0, :3] - goal[0, :3])) < 0.004
+    task._hide_clutter(torch.arange(1))
+    nominal = task.NOMINAL_LIGHT
+    task._set_lighting(torch.arange(1), np.array([[nominal[k] for k in ("azimuth", "elevation", "brightness", "diffuse")]]))
+    view = task.get_obs()["sensor_data"]["wrist"]["rgb"][0].numpy().astype(np.float64)
+    goal_image = obs["extra"]["goal_image"][0].numpy().astype(np.float64)
+    # a few pixels of residual camera offset: compare blurred pictures, around the centre
+    import cv2
+    a, b = (cv2.GaussianBlur(im, (0, 0), 3)[64:192, 64:192] for im in (view, goal_image))
+    assert np.abs(a - b).mean() < 12
