@@ -1,6 +1,7 @@
 """The realistic scene variant of UR5eVisualServo-v1: textures, clutter, start height, 3-axis
 action and the height-aware success rule."""
 
+import cv2
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -152,7 +153,6 @@ def test_grey_photographs_are_painted_and_the_template_phase_moves_the_table(env
     """Tints reach the pixels (SAPIEN ignores a textured material's base colour), and the goal image
     is the view from the goal pose: re-rendering with the camera moved there instead of the scene
     gives the same picture around the target."""
-    from tasks.textures import texture_bank
     grey = np.asarray(texture_bank().object_grey)
     for seed in range(40):
         obs, _ = env.reset(seed=seed)
@@ -163,7 +163,6 @@ def test_grey_photographs_are_painted_and_the_template_phase_moves_the_table(env
     assert np.ptp(centre.mean(0)) > 15, "a painted grey photograph is coloured, not grey"
     task = env.unwrapped
     goal = obs["extra"]["goal_camera_pose"]
-    robot = task.agent.robot
     for _ in range(60):  # servo the camera itself to the goal pose (true error and height)
         xy = torch.clamp(10 * obs["extra"]["true_error"], -1, 1)
         vz = torch.clamp(30 * obs["extra"]["height_error"][:, None], -1, 1)
@@ -177,6 +176,5 @@ def test_grey_photographs_are_painted_and_the_template_phase_moves_the_table(env
     view = task.get_obs()["sensor_data"]["wrist"]["rgb"][0].numpy().astype(np.float64)
     goal_image = obs["extra"]["goal_image"][0].numpy().astype(np.float64)
     # a few pixels of residual camera offset: compare blurred pictures, around the centre
-    import cv2
     a, b = (cv2.GaussianBlur(im, (0, 0), 3)[64:192, 64:192] for im in (view, goal_image))
     assert np.abs(a - b).mean() < 12
