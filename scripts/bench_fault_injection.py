@@ -189,6 +189,8 @@ def kill_chains(ctx, args, work: Path, clean: Path, timing: dict) -> dict:
             argv = [*base, "--root", str(root), "--episodes", str(args.episodes - have), *([] if fresh else ["--resume"])]
             seen = run_collector(ctx, argv, root, work / f"{root.name}.log", (m, delay))
             if not seen["killed"]:  # it finished before the kill: no fault injected
+                if seen["exitcode"] != 0:
+                    raise RuntimeError(f"a collector failed by itself (exit {seen['exitcode']}): see {root}.log")
                 with lock:
                     reserved[0] -= 1
                 continue
@@ -206,20 +208,27 @@ def kill_chains(ctx, args, work: Path, clean: Path, timing: dict) -> dict:
 
     deadline = time.perf_counter() + 60 * args.minutes if args.minutes else float("inf")
 
+    errors = []
+
     def worker(first: int) -> None:
         index = first
-        while time.perf_counter() < deadline:
-            with lock:
-                if reserved[0] >= args.kills:
-                    return
-            chain(index)
-            index += args.jobs
+        try:
+            while time.perf_counter() < deadline and not errors:
+                with lock:
+                    if reserved[0] >= args.kills:
+                        return
+                chain(index)
+                index += args.jobs
+        except Exception as error:  # noqa: BLE001 - re-raised by the main thread
+            errors.append(error)
 
     threads = [threading.Thread(target=worker, args=(i,)) for i in range(args.jobs)]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
+    if errors:
+        raise errors[0]
     return dict(kills=len(results), fresh_kills=sum(r["fresh"] for r in results),
                 resumed_kills=sum(not r["fresh"] for r in results),
                 loadable=sum(r["loadable"] for r in results), episodes_lost=sum(r["lost"] for r in results),

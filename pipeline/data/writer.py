@@ -59,6 +59,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+from lerobot.datasets.io_utils import load_stats
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.data.schema import DEFAULT_TASK, FPS, IMAGE_KEY, ROBOT_TYPE, servo_features
@@ -320,6 +321,9 @@ class DemoWriter:
             self.dataset.save_episode()
             self.dataset.writer.close_writer()  # the data parquet's footer
             self.dataset.meta._close_writer()  # the episode-metadata parquet's footer (lerobot 0.6.1)
+            # aggregate the next episode's statistics from what stats.json holds, as a resumed run does
+            # (not from lerobot's float32 arrays), so a resumed dataset's stats.json equals a clean one's
+            self.dataset.meta.stats = load_stats(self.staging)
             if self._run["first_episode"] is None:
                 self._run["first_episode"] = self.num_episodes - 1
             if seed is not None:
