@@ -13,70 +13,86 @@ progress; a second one abandons it), a SIGKILL or a full disk lose at most the e
 status is 0 only if all requested episodes were written (130 after Ctrl-C, 1 after an error).
 """
 
-import argparse
 import json
 import signal
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import _runtime_env  # noqa: F401,E402  (before torch)
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from pipeline.data import DemoWriter, check_dataset  # noqa: E402
 from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
+from pipeline.distributed import WorkerDied, with_ray_default  # noqa: E402
 
 DEFAULT_NAME = "ur5e_servo_demos"
 
 
-def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=100, help="episodes to record in this run")
-    parser.add_argument("--root", type=Path, default=None, help=f"dataset directory (default datasets/{DEFAULT_NAME})")
-    parser.add_argument("--repo-id", default=None, help="LeRobot repo id (default local/<root name>)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
-    parser.add_argument("--noise", type=float, default=0.0, help="DART noise std on executed actions (0 = none)")
-    parser.add_argument("--num-envs", type=int, default=1, help="parallel simulator processes")
-    parser.add_argument("--matcher", default="cnn_mobilenet_v2", help="matcher producing observation.state")
-    parser.add_argument("--num-distractors", type=int, default=4)
-    parser.add_argument("--with-vz", action="store_true", help="3-axis action (v_x, v_y, v_z)")
-    group = parser.add_mutually_exclusive_group()
-    group.add_argument("--resume", action="store_true", help="append to an existing dataset of the same schema")
-    group.add_argument("--overwrite", action="store_true", help="delete an existing dataset at --root first")
-    args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error("--episodes must be >= 1")
-    if args.noise < 0:
-        parser.error("--noise must be >= 0")
-    args.root = args.root or Path("datasets") / DEFAULT_NAME
+@dataclass
+class CollectArgs:
+    episodes: int = 100
+    """Episodes to record in this run."""
+    root: Path = Path("datasets") / DEFAULT_NAME
+    """Dataset directory."""
+    repo_id: str | None = None
+    """LeRobot repo id stored in the metadata (default local/<root name>)."""
+    seed: int = 0
+    """Seed of the first episode; episode i uses seed + i (after the existing ones with --resume)."""
+    num_envs: int = 1
+    """Parallel simulator processes (each with its own matcher), or Ray workers with --ray."""
+    ray: str | None = None
+    """Run the episodes on Ray: ``--ray`` alone starts a local instance, ``--ray auto`` or
+    ``--ray HOST:PORT`` joins a cluster (``pip install -e '.[ray]'``)."""
+    resume: bool = False
+    """Append to an existing dataset of the same schema."""
+    overwrite: bool = False
+    """Delete an existing dataset at --root first."""
+    verbose: bool = False
+    """Let third-party warnings and logs through."""
+    data: Annotated[CollectConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=CollectConfig)
+
+
+def parse_args(argv=None) -> CollectArgs:
+    args = tyro.cli(CollectArgs, args=with_ray_default(sys.argv[1:] if argv is None else argv), description=__doc__)
+    problems = [message for failed, message in (
+        (args.episodes < 1, "--episodes must be >= 1"),
+        (args.num_envs < 1, "--num-envs must be >= 1"),
+        (args.data.noise < 0, "--noise must be >= 0"),
+        (args.resume and args.overwrite, "--resume and --overwrite exclude each other"),
+    ) if failed]
+    if problems:
+        sys.exit("collect_demos: " + "; ".join(problems))
     return args
 
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    config = CollectConfig(matcher=args.matcher, noise=args.noise, num_distractors=args.num_distractors,
-                           control_mode="pd_tool_vel_z" if args.with_vz else "pd_tool_vel",
-                           torch_threads=1 if args.num_envs > 1 else 2)
+    config = args.data
+    torch.set_num_threads(1 if args.num_envs > 1 else 2)  # workers have one thread each
     try:
-        writer = DemoWriter(args.root, args.repo_id, num_axes=3 if args.with_vz else 2,
+        writer = DemoWriter(args.root, args.repo_id, num_axes=3 if config.control_mode == "pd_tool_vel_z" else 2,
                             resume=args.resume, overwrite=args.overwrite, settings=config.data_settings(),
-                            run_info=dict(args={k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-                                          config=asdict(config)))
+                            run_info=dict(args=json.loads(json.dumps(asdict(args), default=str))))
     except (OSError, ValueError) as error:  # exists / not a directory / schema / settings / damaged
         sys.exit(f"collect_demos: {error}")
     if writer.repair_report:
         print(f"collect_demos: {writer.repair_report}", file=sys.stderr)
-    episodes, start, interrupted, error = [], time.perf_counter(), False, None
+    episodes, frames_written, start, interrupted, error = [], 0, time.perf_counter(), False, None
     with writer:
         first_seed = args.seed + (writer.num_episodes if args.resume else 0)
         seeds = list(range(first_seed, first_seed + args.episodes))
         if repeated := sorted(writer.recorded_seeds.intersection(seeds)):
             sys.exit(f"collect_demos: {args.root} already holds episodes of seeds {repeated[0]}..{repeated[-1]}; "
                      "choose another --seed")
-        progress = tqdm(expert_episodes(seeds, config, args.num_envs), total=len(seeds), unit="episode")
+        progress = tqdm(expert_episodes(seeds, config, args.num_envs, ray_address=args.ray), total=len(seeds),
+                        unit="episode")
         stop = _StopOnCtrlC()
         try:
             for episode in progress:
@@ -84,13 +100,15 @@ def main(argv=None) -> dict:
                     writer.add_frame(**frame)
                 episodes.append(episode)
                 writer.end_episode(seed=episode.seed)
+                frames_written += len(episode.frames)
+                episode.frames.clear()  # written: free the images
                 progress.set_postfix(success=f"{np.mean([e.success for e in episodes]):.2f}",
                                      px=f"{episode.final_px_error:.2f}")
                 if stop.requested:
                     break
         except KeyboardInterrupt:  # the second Ctrl-C: abandon the episode in progress
             interrupted = True
-        except OSError as exc:  # e.g. the disk is full: every committed episode is intact
+        except (OSError, WorkerDied) as exc:  # a full disk, a dead Ray worker: committed episodes are intact
             error = f"{type(exc).__name__}: {exc}"
             print(f"\ncollect_demos: {error}\nThe dataset keeps its {writer.num_episodes} committed episodes; "
                   "fix the cause and continue with --resume.", file=sys.stderr)
@@ -107,7 +125,7 @@ def main(argv=None) -> dict:
     steps = [e.steps_to_threshold for e in episodes if e.steps_to_threshold is not None]
     summary = dict(
         root=str(args.root), requested=args.episodes, episodes=len(episodes),
-        frames=sum(len(e.frames) for e in episodes), interrupted=interrupted, error=error,
+        frames=frames_written, interrupted=interrupted, error=error,
         dataset_episodes=total_episodes, dataset_frames=total_frames,
         success_rate=float(np.mean([e.success for e in episodes])) if episodes else 0.0,
         median_final_px_error=float(np.median([e.final_px_error for e in episodes])) if episodes else None,

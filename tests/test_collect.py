@@ -47,7 +47,7 @@ def test_summary_and_dataset_agree(dataset):
     assert summary["requested"] == 2 and summary["interrupted"] is False and summary["error"] is None
     run = json.loads((root / "collect_runs.json").read_text())[0]
     assert run["seeds"] == [3, 4] and run["first_episode"] == 0
-    assert run["settings"] == CollectConfig(torch_threads=2).data_settings()
+    assert run["settings"] == CollectConfig().data_settings()
 
 
 def test_replaying_recorded_actions_reproduces_recorded_states(dataset):
@@ -75,7 +75,7 @@ def test_existing_dataset_is_refused_without_a_flag(dataset):
     with pytest.raises(SystemExit, match="--resume"):
         collect_demos.main(["--episodes", "1", "--root", str(root)])
     with pytest.raises(SystemExit, match="observation.state|action"):
-        collect_demos.main(["--episodes", "1", "--root", str(root), "--resume", "--with-vz"])
+        collect_demos.main(["--episodes", "1", "--root", str(root), "--resume", "--control-mode", "pd_tool_vel_z"])
     assert tree_digest(root) == before
 
 
