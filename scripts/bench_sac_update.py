@@ -3,10 +3,13 @@
     python scripts/bench_sac_update.py --updates 100 --threads 1
 """
 
-import argparse
 import time
+from dataclasses import dataclass
 
-import torch
+import _runtime_env  # noqa: F401  (before torch)
+
+import torch  # noqa: E402
+import tyro  # noqa: E402
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.gaussian_actor.configuration_gaussian_actor import GaussianActorConfig
 from lerobot.policies.gaussian_actor.modeling_gaussian_actor import GaussianActorPolicy
@@ -46,11 +49,16 @@ def seconds_per_update(update, n: int) -> float:
     return (time.perf_counter() - start) / n
 
 
+@dataclass
+class BenchArgs:
+    updates: int = 100
+    """Timed updates per agent."""
+    threads: int = 1
+    """Torch CPU threads."""
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--updates", type=int, default=100)
-    parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
+    args = tyro.cli(BenchArgs, description=__doc__)
     torch.set_num_threads(args.threads)
     g = torch.Generator().manual_seed(0)
     n = 10_000

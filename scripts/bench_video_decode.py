@@ -9,19 +9,33 @@ Checks that both decode the same pixels (mean absolute difference). Last line: J
 per backend and their ratio.
 """
 
-import argparse
 import json
+import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import _runtime_env  # noqa: F401  (before torch)
 
 import numpy as np  # noqa: E402
+import tyro  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
 from pipeline.data import IMAGE_KEY  # noqa: E402
 
 BACKENDS = ("torchcodec", "pyav")
+
+
+@dataclass
+class BenchArgs:
+    root: Path
+    """A LeRobot dataset written by collect_demos.py."""
+    frames: int = 200
+    """Frames read per round (the first N)."""
+    repeats: int = 3
+    """Rounds, alternating the backends."""
+    verbose: bool = False
+    """Let third-party warnings and logs through."""
 
 
 def decode(root: Path, backend: str, indices: list[int]) -> tuple[float, np.ndarray]:
@@ -34,13 +48,9 @@ def decode(root: Path, backend: str, indices: list[int]) -> tuple[float, np.ndar
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--root", type=Path, required=True, help="a LeRobot dataset written by collect_demos.py")
-    parser.add_argument("--frames", type=int, default=200, help="frames read per round (the first N)")
-    parser.add_argument("--repeats", type=int, default=3)
-    args = parser.parse_args(argv)
+    args = tyro.cli(BenchArgs, args=argv, description=__doc__)
     if not (args.root / "meta" / "info.json").is_file():
-        parser.error(f"--root {args.root} is not a LeRobot dataset (no meta/info.json)")
+        sys.exit(f"bench_video_decode: --root {args.root} is not a LeRobot dataset (no meta/info.json)")
     total = LeRobotDataset(f"local/{args.root.name}", root=args.root, video_backend="pyav").num_frames
     indices = list(range(min(args.frames, total)))
     seconds = {b: [] for b in BACKENDS}
