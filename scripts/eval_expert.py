@@ -1,54 +1,77 @@
-"""Measure the mink expert on seeded UR5eVisualServo-v1 episodes.
+"""Measure the mink expert on seeded UR5eVisualServo-v1 episodes (the raw task: no matcher).
 
-    python scripts/eval_expert.py --episodes 200 [--axes 3] [--noise 0.0]
+    python scripts/eval_expert.py --episodes 200 [--variant realistic] [--control-mode pd_tool_vel_z] [--noise 0.0]
 
-Prints the success rate, the median final pixel error and the median first step at which the
-true error fell below the threshold (E_THRESH * 128 px).
+Prints the success rate, the median final pixel error, the median final |height error| and the
+median first step at which the task's goal condition (``within_threshold``: true error below
+E_THRESH * 128 px, and on ``realistic`` also the height within HEIGHT_TOL) first held; the
+last line is the same as JSON.
 """
 
-import argparse
+import json
 import time
+from dataclasses import dataclass
+from typing import Literal
 
-import gymnasium as gym
-import numpy as np
+import _runtime_env  # noqa: F401  (before torch)
 
-import tasks
-from pipeline.expert import MinkExpert, inject_noise
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import tyro  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import tasks  # noqa: E402
+from pipeline.data.collect import make_dart_expert  # noqa: E402
+from pipeline.rollout import run_episodes, summarize  # noqa: E402
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=0, help="episode i uses seed + i")
-    parser.add_argument("--axes", type=int, choices=(2, 3), default=2)
-    parser.add_argument("--noise", type=float, default=0.0, help="DART noise std on the executed action")
-    args = parser.parse_args()
+@dataclass
+class ExpertArgs:
+    episodes: int = 200
+    """Episodes to run (episode i uses seed + i)."""
+    seed: int = 0
+    """Seed of the first episode."""
+    variant: tasks.Variant = "default"
+    """Task variant."""
+    control_mode: Literal["pd_tool_vel", "pd_tool_vel_z"] | None = None
+    """Action space (None: the variant's; 2 axes on default, 3 on realistic)."""
+    noise: float = 0.0
+    """DART noise std on the executed action (normalised action units)."""
+    verbose: bool = False
+    """Let third-party warnings and logs through."""
 
-    env = gym.make(tasks.ENV_ID, control_mode="pd_tool_vel" if args.axes == 2 else "pd_tool_vel_z")
-    expert = MinkExpert.from_env(env)
-    rng = np.random.default_rng(args.seed)
-    successes, final_px, first_step, lengths = [], [], [], []
-    start, steps = time.time(), 0
-    for i in range(args.episodes):
-        obs, _ = env.reset(seed=args.seed + i)
-        first = None
-        for t in range(1, env.unwrapped.HORIZON + 1):
-            obs, _, terminated, truncated, info = env.step(inject_noise(expert(obs), args.noise, rng))
-            steps += 1
-            if first is None and bool(info["within_threshold"][0]):
-                first = t
-            if bool(terminated[0] or truncated[0]):
-                break
-        successes.append(bool(info["success"][0]))
-        final_px.append(float(info["px_error"][0]))
-        first_step.append(np.nan if first is None else first)
-        lengths.append(t)
-        if not successes[-1]:
-            print(f"seed {args.seed + i}: failed, final error {final_px[-1]:.2f} px after {t} steps")
-    print(f"{args.episodes} episodes, {args.axes} axes, noise {args.noise}: success {np.mean(successes):.3f}, "
-          f"median final error {np.median(final_px):.3f} px (max {np.max(final_px):.3f}), "
-          f"median steps to threshold {np.nanmedian(first_step):.1f}, median length {np.median(lengths):.1f}, "
-          f"{steps / (time.time() - start):.1f} env steps/s")
+
+def main(argv=None) -> dict:
+    args = tyro.cli(ExpertArgs, args=argv, description=__doc__)
+    env = gym.make(tasks.ENV_ID, variant=args.variant, control_mode=args.control_mode)
+    height_error = {}
+
+    def keep_height(step):
+        height_error[step.episode.seed] = abs(float(step.info["height_error"][step.env_index]))
+
+    start = time.time()
+    seeds = [args.seed + i for i in range(args.episodes)]
+    episodes = []
+    for episode in tqdm(run_episodes(env, make_dart_expert(env, args.noise), seeds, on_step=keep_height),
+                        total=len(seeds), unit="episode"):
+        episodes.append(episode)
+        if not episode.success:
+            tqdm.write(f"seed {episode.seed}: failed, final error {episode.final_px_error:.2f} px, height error "
+                       f"{100 * height_error[episode.seed]:.2f} cm after {episode.length} steps")
+    seconds = time.time() - start
+    env.close()
+    heights = [height_error[e.seed] for e in episodes]
+    summary = dict(variant=args.variant, axes=env.action_space.shape[-1], noise=args.noise, **summarize(episodes),
+                   max_final_px_error=round(max(e.final_px_error for e in episodes), 3),
+                   median_final_height_error_cm=round(100 * float(np.median(heights)), 3),
+                   max_final_height_error_cm=round(100 * float(np.max(heights)), 3),
+                   env_steps_per_s=round(sum(e.length for e in episodes) / seconds, 1))
+    print(f"{args.episodes} episodes, {args.variant}, noise {args.noise}: success {summary['success_rate']:.3f}, "
+          f"median final error {summary['median_final_px_error']:.3f} px (max {summary['max_final_px_error']:.3f}), "
+          f"median final height error {summary['median_final_height_error_cm']:.3f} cm, "
+          f"median steps to threshold {summary['median_steps_to_threshold']}, {summary['env_steps_per_s']} env steps/s")
+    print(json.dumps(summary))
+    return summary
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from pipeline.perception import DEFAULT_MATCHER, MatcherName
 from pipeline.rollout import Episode, Step, run_episodes
 from pipeline.servo_env import make_servo_env
 from tasks import Variant
+from tasks.visual_servo import CONTROL_MODES
 
 
 @dataclass(frozen=True)
@@ -36,8 +37,14 @@ class CollectConfig:
     expert action is what is recorded."""
     num_distractors: int = 4
     """Distractor objects per scene."""
-    control_mode: Literal["pd_tool_vel", "pd_tool_vel_z"] = "pd_tool_vel"
-    """``pd_tool_vel`` (v_x, v_y) or ``pd_tool_vel_z`` (v_x, v_y, v_z)."""
+    control_mode: Literal["pd_tool_vel", "pd_tool_vel_z"] | None = None
+    """``pd_tool_vel`` (v_x, v_y) or ``pd_tool_vel_z`` (v_x, v_y, v_z); None: the variant's own
+    (``tasks.visual_servo.CONTROL_MODES``)."""
+
+    @property
+    def num_axes(self) -> int:
+        """Action size of the collected data (2 or 3)."""
+        return 3 if (self.control_mode or CONTROL_MODES[self.variant]) == "pd_tool_vel_z" else 2
 
     def data_settings(self) -> dict:
         """The settings that define what a recorded frame means (all of them): a resumed collection
