@@ -1,10 +1,16 @@
 """Paper Table 1 on our scenes: match rate and time per match of SIFT, ORB, pixel NCC and CNN NCC.
 
     python scripts/benchmark_matching.py --scenes 500 --out outputs/matching
+    python scripts/benchmark_matching.py --zoom 0.7 1.4          # images zoomed about their centre
+    python scripts/benchmark_matching.py --variant realistic     # the task's realistic scenes
+    python scripts/benchmark_matching.py --pairs ../shared/data/KTMdata   # real image pairs
 
-Writes results.json, table.md, examples.png and config.json into --out (see
-``pipeline.perception.benchmark`` for the protocol). The last line printed is one JSON object:
-{"methods": {NAME: {"match_rate": ..., "ms_per_match": ...}}}.
+Scenes: writes results.json, table.md, examples.png and config.json into --out (see
+``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
+{"methods": {NAME: {"match_rate": ..., "ms_per_match": ...}}}. Real pairs (``--pairs``, see
+``pipeline.perception.real_pairs``): writes results.json, success.png and config.json; prints the
+success AUC over IoU thresholds 0, 0.05, ..., 1, the centre-in-box rate and ms per match per
+method, last line {"methods": {NAME: {"auc": ..., "hit_rate": ..., "ms_per_match": ...}}}.
 """
 
 import os
@@ -23,9 +29,10 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import torch  # noqa: E402
 
-from pipeline.perception import MATCHER_NAMES, DeepNCCMatcher, make_matcher  # noqa: E402
+from pipeline.perception import MATCHER_NAMES, TemplateMatcher, make_matcher  # noqa: E402
 from pipeline.perception.benchmark import (Frames, batched_ms_per_image, example_grid, markdown_table,  # noqa: E402
-                                           render_frames, run_method, summarise, write_json)
+                                           render_frames, run_method, summarise, write_json, zoom_frames)
+from pipeline.perception.real_pairs import load_pairs, run_on_pairs, success_plot  # noqa: E402
 from pipeline.perception.weights import MissingWeightsError  # noqa: E402
 
 
@@ -36,6 +43,13 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--same-colour-prob", type=float, default=0.0,
                         help="probability that a distractor copies the target's colour (look-alike stress test)")
     parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--variant", default=None,
+                        help="task variant passed to gym.make (e.g. realistic); default: the task's default scenes")
+    parser.add_argument("--zoom", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                        help="zoom each servo image about its centre by a factor drawn uniformly from [LOW, HIGH] "
+                             "(a synthetic camera-height change; the template keeps its scale)")
+    parser.add_argument("--pairs", type=Path, default=None,
+                        help="folder of real image pairs (KTM layout): run the real-pair benchmark instead of scenes")
     parser.add_argument("--methods", nargs="+", default=list(MATCHER_NAMES), choices=MATCHER_NAMES,
                         help="CNN methods whose weights are missing are skipped with a note")
     parser.add_argument("--threads", type=int, default=2, help="torch and OpenCV threads")
@@ -52,10 +66,43 @@ def load_or_render(args) -> tuple[Frames, int | None]:
         frames = Frames.load(args.frames)
         if len(frames) >= args.scenes:
             return frames, None
-    frames, rejected = render_frames(args.scenes, args.distractors, args.first_seed, args.same_colour_prob)
+    task_kwargs = {} if args.variant is None else dict(variant=args.variant)
+    frames, rejected = render_frames(args.scenes, args.distractors, args.first_seed, args.same_colour_prob,
+                                     **task_kwargs)
     if args.frames is not None:
         frames.save(args.frames)
     return frames, rejected
+
+
+DEEP_PREFIXES = ("cnn_", "hncc_")
+
+
+def build_matcher(name: str, device: str, skipped: dict) -> TemplateMatcher | None:
+    """The matcher called ``name``, or None (noted in ``skipped``) if its weights are missing."""
+    try:
+        return make_matcher(name, device=device) if name.startswith(DEEP_PREFIXES) else make_matcher(name)
+    except MissingWeightsError as error:
+        skipped[name] = str(error)
+        print(f"skipping {name}: {error}", file=sys.stderr)
+        return None
+
+
+def main_pairs(args, config: dict) -> None:
+    """The real-pair benchmark (``--pairs``)."""
+    pairs = load_pairs(args.pairs)
+    results, methods, skipped = {}, {}, {}
+    for name in args.methods:
+        if (matcher := build_matcher(name, args.device, skipped)) is None:
+            continue
+        results[name] = run_on_pairs(matcher, pairs)
+        methods[name] = {k: round(results[name][k], 4 if k != "ms_per_match" else 2)
+                         for k in ("auc", "hit_rate", "ms_per_match")}
+        print(f"{name}: success AUC {methods[name]['auc']:.3f}, centre in box {methods[name]['hit_rate']:.3f}, "
+              f"{methods[name]['ms_per_match']:.1f} ms per match")
+    success_plot({n: r["success_curve"] for n, r in results.items()}, args.out / "success.png", len(pairs))
+    write_json(args.out / "results.json", dict(config=config, n_pairs=len(pairs), skipped=skipped, methods={
+        n: {k: v for k, v in r.items() if k != "iou"} | {"iou": r["iou"].round(4).tolist()} for n, r in results.items()}))
+    print(json.dumps({"methods": methods}))
 
 
 def main() -> None:
@@ -63,31 +110,33 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)
-    config = dict(vars(args), out=str(args.out), frames=str(args.frames), python=platform.python_version(),
-                  torch=torch.__version__, opencv=cv2.__version__, omp_wait_policy=os.environ["OMP_WAIT_POLICY"],
-                  cpu_count=os.cpu_count(), started=time.strftime("%Y-%m-%d %H:%M:%S"))
+    config = dict(vars(args), out=str(args.out), frames=str(args.frames), pairs=str(args.pairs),
+                  python=platform.python_version(), torch=torch.__version__, opencv=cv2.__version__,
+                  omp_wait_policy=os.environ["OMP_WAIT_POLICY"], cpu_count=os.cpu_count(),
+                  started=time.strftime("%Y-%m-%d %H:%M:%S"))
     write_json(args.out / "config.json", config)
+    if args.pairs is not None:
+        return main_pairs(args, config)
 
     frames, rejected = load_or_render(args)
     frames = Frames(**{k: v[:args.scenes] for k, v in vars(frames).items()})
+    zoom = None
+    if args.zoom is not None:
+        frames, zoom = zoom_frames(frames, *args.zoom, seed=args.first_seed)
     summaries, predictions, skipped = {}, {}, {}
     for name in args.methods:
-        try:
-            matcher = make_matcher(name, device=args.device) if name.startswith("cnn_") else make_matcher(name)
-        except MissingWeightsError as error:
-            skipped[name] = str(error)
-            print(f"skipping {name}: {error}", file=sys.stderr)
+        if (matcher := build_matcher(name, args.device, skipped)) is None:
             continue
         result = run_method(matcher, frames)
-        summaries[name] = summarise(result, frames)
-        if isinstance(matcher, DeepNCCMatcher):
+        summaries[name] = summarise(result, frames, zoom)
+        if hasattr(matcher, "extractor"):
             summaries[name]["layer"] = matcher.extractor.name
             summaries[name]["batched_ms_per_image"] = batched_ms_per_image(matcher, frames)
         predictions[name] = result["predictions"]
 
     table = markdown_table(summaries)
     (args.out / "table.md").write_text(f"{len(frames)} frames, {args.threads} threads, device {args.device}\n\n{table}")
-    cnn_first = sorted(predictions, key=lambda n: not n.startswith("cnn_"))
+    cnn_first = sorted(predictions, key=lambda n: not n.startswith(DEEP_PREFIXES))
     example_grid(frames, {n: predictions[n] for n in cnn_first}, args.out / "examples.png", args.examples)
     write_json(args.out / "results.json", dict(config=config, n_frames=len(frames), rejected_frames=rejected,
                                                skipped=skipped, methods=summaries))

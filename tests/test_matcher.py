@@ -10,8 +10,10 @@ import torch
 import torchvision
 from torch import nn
 
-from pipeline.perception import MATCHER_NAMES, DeepNCCMatcher, make_matcher
-from pipeline.perception.backbones import BACKBONES, FeatureExtractor, choose_layer, layer_geometries
+from pipeline.perception import MATCHER_NAMES, DeepNCCMatcher, HierarchicalNCCMatcher, make_matcher
+from pipeline.perception.backbones import (BACKBONES, FeatureExtractor, MultiTapExtractor, choose_layer,
+                                           layer_geometries, tap_geometry)
+from pipeline.perception.ncc import FeatureMapNCC, TemplateSpectra, ncc_map
 from pipeline.perception.weights import (MOBILENET_V2_FILE, MissingWeightsError, checkpoint_path, has_expected_hash,
                                          seed_mobilenet_v2)
 
@@ -41,6 +43,12 @@ def identity_extractor() -> FeatureExtractor:
 def cnn() -> DeepNCCMatcher:
     seed_mobilenet_v2()
     return DeepNCCMatcher("mobilenet_v2")
+
+
+@pytest.fixture(scope="module")
+def hncc() -> HierarchicalNCCMatcher:
+    seed_mobilenet_v2()
+    return make_matcher("hncc_mobilenet_v2")
 
 
 # ---------------------------------------------------------------- NCC (Eq. 1)
@@ -115,6 +123,68 @@ def test_multi_scale_finds_a_resized_template(cnn):
     assert abs(x - 80) < 2 and abs(y - 100) < 2
 
 
+# ---------------------------------------------------------------- hierarchical, scale-adaptive matcher
+def test_cached_spectrum_ncc_equals_ncc_map():
+    generator = torch.Generator().manual_seed(0)
+    features = torch.randn(3, 6, 40, 52, generator=generator)
+    templates = torch.randn(3, 6, 9, 7, generator=generator)
+    maps = FeatureMapNCC(features)
+    torch.testing.assert_close(maps.scores(TemplateSpectra(templates)), ncc_map(features, templates), atol=1e-5, rtol=0)
+    one = maps.scores(TemplateSpectra(templates[:1]))  # one template against every map
+    torch.testing.assert_close(one[2], ncc_map(features[2:], templates[:1])[0], atol=1e-5, rtol=0)
+
+
+def test_tap_geometry_and_shapes():
+    features = torchvision.models.mobilenet_v2().features
+    assert [(t.receptive_field, t.stride) for t in (tap_geometry(features, m) for m in ("0", "4.conv.0", "7.conv.0"))] \
+        == [(3, 2), (19, 4), (59, 8)]
+    block, last_layer = tap_geometry(features, "3"), tap_geometry(features, "3.conv.3")  # a block ends with its last layer
+    assert (block.receptive_field, block.stride) == (last_layer.receptive_field, last_layer.stride)
+    with pytest.raises(ValueError, match="no module"):
+        tap_geometry(features, "4.conv.9")
+    extractor = MultiTapExtractor(features, ("7.conv.0", "0"), (0.5,) * 3, (0.25,) * 3)
+    maps = extractor(torch.zeros(2, 45, 70, 3, dtype=torch.uint8))
+    assert [tuple(m.shape) for m in maps] == [(2, 192, 6, 9), (2, 32, 23, 35)]  # ceil(H / stride) cells
+
+
+@pytest.mark.parametrize("row, col, h, w", [(40, 40, 32, 32), (101, 150, 32, 32), (190, 23, 48, 20), (0, 224, 32, 32),
+                                            (120, 60, 12, 14)])
+def test_hncc_finds_a_cut_template_of_any_size(hncc, row, col, h, w):
+    image = textured_scene(4)
+    x, y, score = hncc.match(image, image[row:row + h, col:col + w].copy())
+    assert abs(x - (col + w / 2)) < 1 and abs(y - (row + h / 2)) < 1 and score > 0.7
+
+
+@pytest.mark.parametrize("factor", [0.75, 1.0, 1.3])
+def test_hncc_estimates_the_targets_scale(hncc, factor):
+    """The template is a 32 px view of a region the image shows ``factor`` times as large."""
+    image = textured_scene(17)
+    side = round(32 * factor)
+    template = cv2.resize(image[100:100 + side, 80:80 + side], (32, 32), interpolation=cv2.INTER_AREA)
+    x, y, _, sigma = hncc.match_with_scale(torch.from_numpy(image)[None], torch.from_numpy(template)[None])[0].tolist()
+    assert abs(x - (80 + side / 2)) < 2 and abs(y - (100 + side / 2)) < 2
+    assert abs(np.log(sigma / factor)) < 0.08
+
+
+def test_hncc_batched_equals_unbatched_and_broadcasts(hncc):
+    images = np.stack([textured_scene(s) for s in (5, 6, 7)])
+    templates = np.stack([images[0, 10:42, 20:52], images[1, 120:152, 90:122], images[2, 200:232, 180:212]])
+    batched = hncc.match_batch(torch.from_numpy(images), torch.from_numpy(templates))
+    single = torch.tensor([hncc.match(i, t) for i, t in zip(images, templates)])
+    torch.testing.assert_close(batched, single, atol=1e-4, rtol=0)
+    prepared = hncc.prepare(torch.from_numpy(templates[:1]))
+    both = hncc.match_with_scale(torch.from_numpy(np.stack([images[0], images[0]])), prepared)
+    assert both.shape == (2, 4) and torch.allclose(both[0], both[1])
+
+
+def test_hncc_refuses_bad_settings():
+    with pytest.raises(ValueError, match="one non-negative weight per tap"):
+        HierarchicalNCCMatcher(MultiTapExtractor(torchvision.models.mobilenet_v2().features, ("0",), (0,) * 3,
+                                                 (1,) * 3), weights=(1.0, 1.0))
+    with pytest.raises(ValueError, match="no tap hierarchy"):
+        HierarchicalNCCMatcher("resnet18")
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_equals_cpu(cnn):
@@ -144,11 +214,12 @@ def test_seeding_is_offline_and_idempotent(tmp_path, monkeypatch):
     assert time.perf_counter() - start < 2.0
 
 
+@pytest.mark.parametrize("kind", ["cnn", "hncc"])
 @pytest.mark.parametrize("backbone", sorted(BACKBONES))
-def test_missing_weights_say_which_file_and_where(tmp_path, monkeypatch, backbone):
+def test_missing_weights_say_which_file_and_where(tmp_path, monkeypatch, backbone, kind):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
     with pytest.raises(MissingWeightsError) as error:
-        DeepNCCMatcher(backbone)
+        make_matcher(f"{kind}_{backbone}")
     message = str(error.value)
     assert checkpoint_path(BACKBONES[backbone].weights).name in message
     assert str(tmp_path / "hub" / "checkpoints") in message and "TORCH_HOME" in message
@@ -168,7 +239,7 @@ def test_vgg16_finds_a_cut_template():
     (np.zeros((64, 64), np.uint8), np.zeros((32, 32, 3), np.uint8), ValueError, "(H, W, 3)"),
     (np.zeros((64, 64, 4), np.uint8), np.zeros((32, 32, 3), np.uint8), ValueError, "(B, H, W, 3)"),
 ])
-@pytest.mark.parametrize("name", ["pixel_ncc", "sift", "cnn_mobilenet_v2"])
+@pytest.mark.parametrize("name", ["pixel_ncc", "sift", "cnn_mobilenet_v2", "hncc_mobilenet_v2"])
 def test_bad_inputs_raise_clear_errors(cnn, name, image, template, error, words):
     with pytest.raises(error, match=words.replace("(", r"\(").replace(")", r"\)")):
         make_matcher(name).match(image, template)
@@ -183,7 +254,8 @@ def test_template_count_must_match_the_images(cnn):
 def test_unknown_matcher_name_lists_the_choices():
     with pytest.raises(ValueError, match="cnn_mobilenet_v2"):
         make_matcher("cnn_resnet")
-    assert set(MATCHER_NAMES) == {"sift", "orb", "pixel_ncc", "cnn_mobilenet_v2", "cnn_vgg16"}
+    assert set(MATCHER_NAMES) == {"sift", "orb", "pixel_ncc", "cnn_mobilenet_v2", "cnn_vgg16", "hncc_mobilenet_v2",
+                                  "hncc_vgg16"}
 
 
 # ---------------------------------------------------------------- classical baselines

@@ -3,28 +3,33 @@
 Every matcher offers ``match(image, template) -> (x, y, score)`` in pixels of ``image`` and the
 batched ``match_batch(images, templates) -> (B, 3)`` tensor; see ``base`` for the conventions.
 ``make_matcher(name)`` builds one by name: ``cnn_<backbone>`` (deep-feature NCC, the paper's
-method) or a baseline ``sift``, ``orb``, ``pixel_ncc``.
+method, one layer), ``hncc_<backbone>`` (hierarchical: NCC fused over several depths and searched
+over template scales, with a scale estimate) or a baseline ``sift``, ``orb``, ``pixel_ncc``.
 """
 
 from pipeline.perception.backbones import BACKBONES
 from pipeline.perception.base import TemplateMatcher
 from pipeline.perception.classical import KeypointMatcher, PixelNCCMatcher
 from pipeline.perception.deep_ncc import DeepNCCMatcher
+from pipeline.perception.hierarchical import HIERARCHIES, HierarchicalNCCMatcher
 
 DEFAULT_MATCHER = "cnn_mobilenet_v2"
-MATCHER_NAMES = ("sift", "orb", "pixel_ncc", *(f"cnn_{b}" for b in BACKBONES))
+MATCHER_NAMES = ("sift", "orb", "pixel_ncc", *(f"cnn_{b}" for b in BACKBONES), *(f"hncc_{b}" for b in HIERARCHIES))
 
 
 def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
-    """A matcher by name (one of MATCHER_NAMES); ``deep_kwargs`` go to ``DeepNCCMatcher`` (device, scales, ...)."""
+    """A matcher by name (one of MATCHER_NAMES); ``deep_kwargs`` go to ``DeepNCCMatcher`` or
+    ``HierarchicalNCCMatcher`` (device, scales, ...)."""
     if name in ("sift", "orb"):
         return KeypointMatcher(name)
     if name == "pixel_ncc":
         return PixelNCCMatcher()
     if name.startswith("cnn_") and name[4:] in BACKBONES:
         return DeepNCCMatcher(name[4:], **deep_kwargs)
+    if name.startswith("hncc_") and name[5:] in HIERARCHIES:
+        return HierarchicalNCCMatcher(name[5:], **deep_kwargs)
     raise ValueError(f"unknown matcher {name!r}; choose from {MATCHER_NAMES}")
 
 
-__all__ = ["DEFAULT_MATCHER", "MATCHER_NAMES", "DeepNCCMatcher", "KeypointMatcher", "PixelNCCMatcher",
-           "TemplateMatcher", "make_matcher"]
+__all__ = ["DEFAULT_MATCHER", "MATCHER_NAMES", "DeepNCCMatcher", "HierarchicalNCCMatcher", "KeypointMatcher",
+           "PixelNCCMatcher", "TemplateMatcher", "make_matcher"]

@@ -126,10 +126,87 @@ class FeatureExtractor(nn.Module):
         return cls(features[:layer.depth], layer.stride, layer.receptive_field, transform.mean, transform.std,
                    name=f"{backbone}[:{layer.depth}]")
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
+    def padded_input(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 (B, H, W, 3) -> normalised float (B, 3, H + 2 context_px, W + 2 context_px), border replicated."""
         pixels = (images.permute(0, 3, 1, 2).float() - self.pixel_mean) / self.pixel_std
         if self.context_px:
             pixels = F.pad(pixels, [self.context_px] * 4, mode="replicate")
-        features = self.body(pixels.contiguous(memory_format=torch.channels_last))
-        crop = self.context_cells
-        return features[..., crop:features.shape[-2] - crop, crop:features.shape[-1] - crop] if crop else features
+        return pixels.contiguous(memory_format=torch.channels_last)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        features = self.body(self.padded_input(images))
+        return _crop_cells(features, self.context_cells)
+
+
+def _crop_cells(features: torch.Tensor, cells: int) -> torch.Tensor:
+    """Drop ``cells`` cells of padding context from each side of (B, C, H, W) features."""
+    return features[..., cells:features.shape[-2] - cells, cells:features.shape[-1] - cells] if cells else features
+
+
+@dataclass(frozen=True)
+class Tap:
+    """One feature map inside a backbone's ``features``: the module whose output it is, its geometry."""
+    module: str  # qualified name inside ``features``, e.g. "4.conv.0" (block 4's 1x1 expansion + BN + ReLU6)
+    receptive_field: int  # px
+    stride: int  # px per cell
+
+
+def tap_geometry(features: nn.Sequential, module: str) -> Tap:
+    """Receptive field and stride (px) of the output of ``features``' submodule ``module``, counting
+    every convolution and pooling run before it ends (modules are listed in execution order)."""
+    names = dict(features.named_modules())
+    if module not in names:
+        raise ValueError(f"no module {module!r} in the backbone's features; e.g. '0', '4.conv.0'")
+    receptive_field, stride, inside = 1, 1, False
+    for name, layer in features.named_modules():
+        if name == module or name.startswith(module + "."):
+            inside = True
+        elif inside:
+            break
+        if isinstance(layer, (nn.Conv2d, nn.MaxPool2d, nn.AvgPool2d)):
+            kernel, step = _pair(layer.kernel_size)[0], _pair(layer.stride)[0]
+            dilation = _pair(getattr(layer, "dilation", 1))[0]
+            receptive_field += (kernel - 1) * dilation * stride
+            stride *= step
+    return Tap(module, receptive_field, stride)
+
+
+class MultiTapExtractor(FeatureExtractor):
+    """uint8 (B, H, W, 3) images -> one feature map per tap, each (B, C_k, ceil(H/S_k), ceil(W/S_k)).
+
+    One forward pass through ``features`` up to the block of the deepest tap; forward hooks keep the
+    tapped outputs. Padding as in ``FeatureExtractor``, with the context of the widest receptive
+    field rounded up to whole cells of the coarsest tap, so every tap crops whole cells and cell
+    (p, q) of tap k keeps its place at pixel (q, p) * S_k + const_k for every image size."""
+
+    def __init__(self, features: nn.Sequential, taps: tuple[str, ...], pixel_mean, pixel_std, name: str = "custom"):
+        """taps: qualified module names inside ``features`` (see ``tap_geometry``), any order."""
+        self.taps = tuple(tap_geometry(features, module) for module in taps)
+        last_block = max(int(tap.module.split(".")[0]) for tap in self.taps)
+        coarsest = max(tap.stride for tap in self.taps)
+        widest = max(tap.receptive_field for tap in self.taps)
+        super().__init__(features[:last_block + 1], coarsest, widest, pixel_mean, pixel_std, name)
+        modules = dict(self.body.named_modules())
+        self._outputs: dict[str, torch.Tensor] = {}
+        for tap in self.taps:
+            modules[tap.module].register_forward_hook(
+                lambda _module, _inputs, output, key=tap.module: self._outputs.__setitem__(key, output))
+
+    @classmethod
+    def from_torchvision(cls, backbone: str, taps: tuple[str, ...], download: bool = False) -> "MultiTapExtractor":
+        """ImageNet ``backbone`` (a key of BACKBONES) read at ``taps``; weights as in ``FeatureExtractor``."""
+        if backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {backbone!r}; choose from {sorted(BACKBONES)}")
+        weights = BACKBONES[backbone].weights
+        if not download:
+            require_checkpoint(weights)
+        features = torchvision.models.get_model(backbone, weights=weights).features
+        transform = weights.transforms()
+        return cls(features, taps, transform.mean, transform.std, name=f"{backbone}{{{','.join(taps)}}}")
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        self._outputs.clear()
+        self.body(self.padded_input(images))
+        features = [_crop_cells(self._outputs[tap.module], self.context_px // tap.stride) for tap in self.taps]
+        self._outputs.clear()
+        return features

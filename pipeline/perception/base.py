@@ -41,6 +41,8 @@ class TemplateMatcher:
     """Finds a template in images; subclasses implement ``prepare``, ``template_shape`` and ``match_prepared``."""
 
     name: str = "matcher"
+    estimates_scale: bool = False
+    """True if the matcher offers ``match_with_scale`` -> (B, 4) (x, y, score, scale)."""
 
     def prepare(self, templates: torch.Tensor) -> Any:
         """(B, h, w, 3) uint8 templates -> the matcher's cached form of them (one per episode)."""
@@ -59,6 +61,11 @@ class TemplateMatcher:
 
         ``templates`` is a (B, h, w, 3) uint8 tensor or the result of ``prepare``; a batch of one
         template is matched against every image. The result is on the device of ``images``."""
+        images, prepared = self.checked_inputs(images, templates)
+        return self.match_prepared(images, prepared).to(images.device)
+
+    def checked_inputs(self, images, templates) -> tuple[torch.Tensor, Any]:
+        """``match_batch``'s checks: images as a (B, H, W, 3) uint8 tensor, templates prepared."""
         images = as_image_batch(images)
         prepared = self.prepare(as_image_batch(templates, "templates")) if isinstance(
             templates, (torch.Tensor, np.ndarray)) else templates
@@ -66,7 +73,7 @@ class TemplateMatcher:
         if count not in (1, len(images)):
             raise ValueError(f"{count} templates for {len(images)} images: pass one template or one per image")
         check_fits(tuple(images.shape[1:3]), tuple(template_hw))
-        return self.match_prepared(images, prepared).to(images.device)
+        return images, prepared
 
     def match(self, image: np.ndarray, template: np.ndarray) -> tuple[float, float, float]:
         """Locate an (h, w, 3) uint8 ``template`` in an (H, W, 3) uint8 ``image``: (x, y, score), x, y in px."""

@@ -67,10 +67,11 @@ def target_component(segmentation: np.ndarray, target_id: int) -> np.ndarray:
 
 
 def render_frames(n_scenes: int, num_distractors: int, first_seed: int = 0,
-                  same_colour_prob: float = 0.0) -> tuple[Frames, int]:
-    """Render ``n_scenes`` valid frames (see module docstring); also returns how many were rejected."""
+                  same_colour_prob: float = 0.0, **task_kwargs) -> tuple[Frames, int]:
+    """Render ``n_scenes`` valid frames (see module docstring); also returns how many were rejected.
+    ``task_kwargs`` go to ``gym.make`` (e.g. ``variant="realistic"``)."""
     env = gym.make(tasks.ENV_ID, num_distractors=num_distractors, same_colour_prob=same_colour_prob,
-                   obs_mode="rgb+segmentation")
+                   obs_mode="rgb+segmentation", **task_kwargs)
     rows, rejected, seed = [], 0, first_seed
     with tqdm(total=n_scenes, desc="render scenes", unit="scene") as bar:
         while len(rows) < n_scenes:
@@ -88,7 +89,7 @@ def render_frames(n_scenes: int, num_distractors: int, first_seed: int = 0,
 def _render_one(env, seed: int):
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
-    action = torch.as_tensor(rng.uniform(-1, 1, (1, 2)), dtype=torch.float32)
+    action = torch.as_tensor(rng.uniform(-1, 1, (1, *env.unwrapped.single_action_space.shape)), dtype=torch.float32)
     for _ in range(rng.integers(0, MAX_RANDOM_STEPS + 1)):
         obs, _, terminated, truncated, _ = env.step(action)
         if (terminated | truncated).any():
@@ -105,6 +106,26 @@ def _render_one(env, seed: int):
             extra["object_colours"])
 
 
+def zoom_frames(frames: Frames, low: float, high: float, seed: int = 0) -> tuple[Frames, np.ndarray]:
+    """Zoom each servo image (and its target mask and centroid) about the image centre by a factor
+    drawn uniformly from [low, high] (seeded): a synthetic change of camera height, the template
+    keeping its scale. Zooming out fills the border by replicating the edge. Returns the frames and
+    the (N,) factors (the target's true scale relative to the template, up to perspective)."""
+    factors = np.random.default_rng(seed).uniform(low, high, len(frames))
+    height, width = frames.images.shape[1:3]
+    centre = np.array([width / 2, height / 2])
+    images, masks = [], []
+    for image, mask, factor in zip(frames.images, frames.target_masks, factors):
+        # pixel (x, y) in our convention = OpenCV's (x - 0.5, y - 0.5); x' = factor * (x - c) + c
+        warp = np.array([[factor, 0, (1 - factor) * (centre[0] - 0.5)], [0, factor, (1 - factor) * (centre[1] - 0.5)]])
+        images.append(cv2.warpAffine(image, warp, (width, height), flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REPLICATE))
+        masks.append(cv2.warpAffine(mask.astype(np.uint8), warp, (width, height), flags=cv2.INTER_NEAREST) > 0)
+    zoomed = dict(vars(frames), images=np.stack(images), target_masks=np.stack(masks),
+                  centroids=(frames.centroids - centre) * factors[:, None] + centre)
+    return Frames(**zoomed), factors
+
+
 def wilson_interval(hits: int, n: int, z: float = WILSON_Z) -> tuple[float, float]:
     """95 % Wilson score interval of a binomial proportion."""
     if n == 0:
@@ -116,16 +137,20 @@ def wilson_interval(hits: int, n: int, z: float = WILSON_Z) -> tuple[float, floa
 
 
 def run_method(matcher: TemplateMatcher, frames: Frames) -> dict:
-    """Predictions (N, 3) and per-frame time (s) of one matcher, one frame at a time."""
+    """Predictions (N, 3), per-frame time (s) and, for matchers that estimate it, the scale (N,) of
+    one matcher, one frame at a time."""
     predictions, seconds = [], []
+    match = matcher.match_with_scale if matcher.estimates_scale else matcher.match_batch
     for image, template in tqdm(zip(frames.images, frames.templates), total=len(frames), desc=matcher.name,
                                 unit="match", leave=False):
         prepared = matcher.prepare(torch.from_numpy(template)[None])
         image = torch.from_numpy(image)[None]
         start = time.perf_counter()
-        predictions.append(matcher.match_batch(image, prepared)[0].numpy())
+        predictions.append(match(image, prepared)[0].numpy())
         seconds.append(time.perf_counter() - start)
-    return dict(predictions=np.stack(predictions), seconds=np.array(seconds))
+    predictions = np.stack(predictions)
+    return dict(predictions=predictions[:, :3], seconds=np.array(seconds),
+                scales=predictions[:, 3] if matcher.estimates_scale else None)
 
 
 def batched_ms_per_image(matcher: DeepNCCMatcher, frames: Frames, batch: int = THROUGHPUT_BATCH) -> float:
@@ -147,14 +172,17 @@ def hits_of(predictions: np.ndarray, frames: Frames) -> np.ndarray:
     return found & frames.target_masks[np.arange(len(x)), rows, cols]
 
 
-def subsets(frames: Frames) -> dict[str, np.ndarray]:
-    """Named boolean frame subsets for the breakdown: lighting extremes and look-alike distractors."""
+def subsets(frames: Frames, zoom: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Named boolean frame subsets for the breakdown: lighting extremes, look-alike distractors and,
+    for zoomed frames (``zoom_frames``), the zoom's lowest and highest quartile."""
     brightness, diffuse = frames.light_params[:, 2], frames.light_params[:, 3]
     colour_distance = np.linalg.norm(frames.object_colours[:, 1:] - frames.object_colours[:, :1], axis=-1)
     same_colour = colour_distance < SIMILAR_COLOUR_DISTANCE  # (N, distractors)
     same_kind = frames.object_kinds[:, 1:] == frames.object_kinds[:, :1]
+    by_zoom = {} if zoom is None else {"zoom_lowest_quartile": zoom <= np.quantile(zoom, 0.25),
+                                       "zoom_highest_quartile": zoom >= np.quantile(zoom, 0.75)}
     return {
-        "all": np.ones(len(frames), dtype=bool),
+        "all": np.ones(len(frames), dtype=bool), **by_zoom,
         "brightness_lowest_quartile": brightness <= np.quantile(brightness, 0.25),
         "brightness_highest_quartile": brightness >= np.quantile(brightness, 0.75),
         "diffuse_lowest_quartile": diffuse <= np.quantile(diffuse, 0.25),
@@ -166,18 +194,22 @@ def subsets(frames: Frames) -> dict[str, np.ndarray]:
     }
 
 
-def summarise(result: dict, frames: Frames) -> dict:
-    """Match rate (+ Wilson 95 %), pixel error to the centroid, timing, and the subset breakdown."""
+def summarise(result: dict, frames: Frames, zoom: np.ndarray | None = None) -> dict:
+    """Match rate (+ Wilson 95 %), pixel error to the centroid, timing, the subset breakdown and, for
+    zoomed frames and a scale-estimating matcher, the median |log(estimated scale / zoom)| on hits."""
     hits = hits_of(result["predictions"], frames)
     error = np.linalg.norm(result["predictions"][:, :2] - frames.centroids, axis=1)
     found = np.isfinite(error)
     ms = result["seconds"] * 1e3
     breakdown = {}
-    for name, subset in subsets(frames).items():
+    for name, subset in subsets(frames, zoom).items():
         n, k = int(subset.sum()), int(hits[subset].sum())
         breakdown[name] = dict(n=n, match_rate=k / max(n, 1), wilson95=wilson_interval(k, n))
+    scale_error = {}
+    if result.get("scales") is not None and zoom is not None and hits.any():
+        scale_error["log_scale_error_median_hits"] = float(np.median(np.abs(np.log(result["scales"] / zoom))[hits]))
     return dict(
-        match_rate=float(hits.mean()), wilson95=wilson_interval(int(hits.sum()), len(hits)),
+        **scale_error, match_rate=float(hits.mean()), wilson95=wilson_interval(int(hits.sum()), len(hits)),
         lost_rate=float(1 - found.mean()),
         px_error_median=float(np.median(error[found])) if found.any() else None,
         px_error_p95=float(np.percentile(error[found], 95)) if found.any() else None,

@@ -12,10 +12,19 @@ FLAT_WINDOW_EPS = 1e-6
 """A window whose centred energy is below this fraction of the template's gets a score near 0."""
 
 
+def integral_image(x: torch.Tensor) -> torch.Tensor:
+    """float64 summed-area table of x (..., H, W) -> (..., H+1, W+1), zero first row and column."""
+    return F.pad(x.double().cumsum(-1).cumsum(-2), (1, 0, 1, 0))
+
+
+def window_sum(integral: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """Sums over every h x w window from a summed-area table (..., H+1, W+1) -> (..., H-h+1, W-w+1)."""
+    return integral[..., h:, w:] - integral[..., :-h, w:] - integral[..., h:, :-w] + integral[..., :-h, :-w]
+
+
 def box_sum(x: torch.Tensor, h: int, w: int) -> torch.Tensor:
     """Sum of x (B, H, W) over every h x w window -> (B, H-h+1, W-w+1), via a float64 integral image."""
-    integral = F.pad(x.double().cumsum(-1).cumsum(-2), (1, 0, 1, 0))
-    return integral[..., h:, w:] - integral[..., :-h, w:] - integral[..., h:, :-w] + integral[..., :-h, :-w]
+    return window_sum(integral_image(x), h, w)
 
 
 def ncc_map(features: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
@@ -72,3 +81,46 @@ def refined_peak(scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
     left = scores[index, row, (col - 1).clamp(min=0)]
     right = scores[index, row, (col + 1).clamp(max=width - 1)]
     return row + offset(up, down, row_inside), col + offset(left, right, col_inside), peak
+
+
+class TemplateSpectra:
+    """Zero-mean templates (B, C, h, w) ready for ``FeatureMapNCC``: their energy, and their FFT per
+    map size, computed on first use and kept (a template is fixed over an episode, the map size too)."""
+
+    def __init__(self, template: torch.Tensor):
+        self.centred = template.float() - template.float().mean((2, 3), keepdim=True)
+        self.energy = self.centred.square().sum((1, 2, 3)).double()[:, None, None]  # (B, 1, 1)
+        self.shape = tuple(template.shape[-2:])
+        self._spectra: dict[tuple[int, int], torch.Tensor] = {}
+
+    def spectrum(self, size: tuple[int, int]) -> torch.Tensor:
+        """rfft2 of the zero-padded templates at map size (H, W) -> (B, C, H, W // 2 + 1) complex."""
+        if size not in self._spectra:
+            self._spectra[size] = torch.fft.rfft2(self.centred, s=size)
+        return self._spectra[size]
+
+
+class FeatureMapNCC:
+    """NCC (Eq. 1) of any number of templates against one batch of feature maps (B, C, H, W).
+
+    The same quantity as ``ncc_map`` (per-channel window means, channels summed), organised so that
+    the map's FFT and its float64 summed-area tables are computed once per image and shared by every
+    template scale: the numerator is one channel-summed product of spectra and one inverse FFT per
+    template, the window sums and energies are four look-ups in the summed-area tables."""
+
+    def __init__(self, features: torch.Tensor):
+        self.size = tuple(features.shape[-2:])
+        features = features.float() - features.float().mean((2, 3), keepdim=True)
+        self.spectrum = torch.fft.rfft2(features)
+        self.channel_integral = integral_image(features)  # (B, C, H+1, W+1)
+        self.energy_integral = integral_image(features.square().sum(1))  # (B, H+1, W+1)
+
+    def scores(self, templates: TemplateSpectra) -> torch.Tensor:
+        """(B, H-h+1, W-w+1) NCC; a batch of one template is compared with every map."""
+        (height, width), (h, w) = self.size, templates.shape
+        correlation = torch.fft.irfft2((self.spectrum * templates.spectrum(self.size).conj()).sum(1), s=self.size)
+        numerator = correlation[..., :height - h + 1, :width - w + 1]
+        window_energy = (window_sum(self.energy_integral, h, w)
+                         - window_sum(self.channel_integral, h, w).square().sum(1) / (h * w))
+        floor = FLAT_WINDOW_EPS * templates.energy
+        return (numerator / torch.sqrt(window_energy.clamp_min(0).maximum(floor) * templates.energy)).float()

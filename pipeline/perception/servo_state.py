@@ -12,6 +12,17 @@ and returns the task's obs dict plus ``obs["state"]``: float32 (num_envs, 3 + ac
 ``obs["matched_px"]``: the raw match (x, y) in pixels (NaN when lost), for pictures.
 A lost match (classical matchers only: NaN) keeps that env's previous e and sets gamma = 0.
 
+With a 3-axis action (v_x, v_y, v_z; the task's ``pd_tool_vel_z``) the state also holds the scale
+error, after gamma: s(t) = (e_x, e_y, gamma, e_s, a(t-1)) with
+
+    e_s = log(sigma) - log(sigma*)       sigma = the matched scale (the target's size in the image
+                                         over its size in the template), sigma* = the same on the
+                                         goal image; e_s < 0: the target looks smaller than at the
+                                         goal, i.e. the camera is farther away
+
+which needs a matcher that estimates scale (``estimates_scale``, e.g. ``hncc_mobilenet_v2``). The
+2-axis state is unchanged.
+
 ``reward_source="true"`` keeps the task's reward (computed from the true projected target);
 ``"matcher"`` recomputes Eq. 4 from the matcher's error (-1 while ||e|| >= E_THRESH, else 0), as
 the paper literally states, keeping the task's rule that a failed episode's return is FAIL_RETURN.
@@ -24,6 +35,8 @@ import torch
 from pipeline.perception import DEFAULT_MATCHER, TemplateMatcher, make_matcher
 
 HALF_IMAGE_PX = 128.0
+SCALE_ACTION_DIM = 3
+"""Action size (v_x, v_y, v_z) at which the state gains the scale error e_s."""
 REWARD_SOURCES = ("true", "matcher")
 
 
@@ -40,9 +53,15 @@ class ServoStateWrapper(gym.Wrapper):
         self.num_envs, self.device = task.num_envs, task.device
         self.e_thresh, self.fail_return = task.E_THRESH, task.FAIL_RETURN
         self.action_dim = task.single_action_space.shape[0]
-        low = np.array([-2.0, -2.0, -1.0] + [-1.0] * self.action_dim, dtype=np.float32)
+        self.with_scale = self.action_dim == SCALE_ACTION_DIM
+        if self.with_scale and not self.matcher.estimates_scale:
+            raise ValueError(f"a {SCALE_ACTION_DIM}-axis action (v_z) puts the scale error in the state, which needs "
+                             f"a matcher that estimates scale (e.g. 'hncc_mobilenet_v2'); {self.matcher.name!r} "
+                             f"does not")
+        low = np.array([-2.0, -2.0, -1.0] + [-1.0] * self.with_scale + [-1.0] * self.action_dim, dtype=np.float32)
         self.single_state_space = gym.spaces.Box(low, -low, dtype=np.float32)
-        """Bounds of one env's state: e in [-2, 2] (matched centre and s* both lie in the image), gamma and a in [-1, 1]."""
+        """Bounds of one env's state: e in [-2, 2] (matched centre and s* both lie in the image), gamma,
+        e_s (a log scale ratio) and a in [-1, 1]."""
         self.observation_space = gym.spaces.Dict({
             **env.observation_space.spaces,
             "state": gym.spaces.Box(np.tile(low, (self.num_envs, 1)), np.tile(-low, (self.num_envs, 1)), dtype=np.float32),
@@ -51,6 +70,9 @@ class ServoStateWrapper(gym.Wrapper):
         self._templates = None
         self.desired_feature = torch.zeros(self.num_envs, 2, device=self.device)
         """s* in pixels of the wrist image, per env."""
+        self.desired_log_scale = torch.zeros(self.num_envs, device=self.device)
+        """log sigma* (the matched scale on the goal image), per env; used with a 3-axis action."""
+        self._log_scale_error = torch.zeros(self.num_envs, device=self.device)
         self._error = torch.zeros(self.num_envs, 2, device=self.device)
         self._previous_action = torch.zeros(self.num_envs, self.action_dim, device=self.device)
         self._matcher_return = torch.zeros(self.num_envs, device=self.device)
@@ -61,8 +83,11 @@ class ServoStateWrapper(gym.Wrapper):
         reset = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         reset[torch.as_tensor(env_idx, device=self.device).long() if env_idx is not None else slice(None)] = True
         self._templates = self.matcher.prepare(obs["extra"]["template"])
-        goal_peak = self.matcher.match_batch(obs["extra"]["goal_image"], self._templates)[:, :2].to(self.device)
-        self.desired_feature = torch.where(reset[:, None], goal_peak, self.desired_feature)
+        goal_match = self._match(obs["extra"]["goal_image"])
+        self.desired_feature = torch.where(reset[:, None], goal_match[:, :2], self.desired_feature)
+        if self.with_scale:
+            self.desired_log_scale = torch.where(reset, goal_match[:, 3].log(), self.desired_log_scale)
+            self._log_scale_error[reset] = 0
         self._error[reset] = 0
         self._previous_action[reset] = 0
         self._matcher_return[reset] = 0
@@ -77,13 +102,23 @@ class ServoStateWrapper(gym.Wrapper):
             reward = self._matcher_reward(info["fail"])
         return obs, reward, terminated, truncated, info
 
+    def _match(self, images: torch.Tensor) -> torch.Tensor:
+        """(num_envs, 3) (x, y, score), or (num_envs, 4) with the scale when the state needs it."""
+        match = self.matcher.match_with_scale if self.with_scale else self.matcher.match_batch
+        return match(images, self._templates).to(self.device)
+
     def _with_state(self, obs: dict) -> dict:
-        match = self.matcher.match_batch(obs["sensor_data"]["wrist"]["rgb"], self._templates).to(self.device)
+        match = self._match(obs["sensor_data"]["wrist"]["rgb"])
         error = (match[:, :2] - self.desired_feature) / HALF_IMAGE_PX
         found = torch.isfinite(error).all(-1)
         self._error = torch.where(found[:, None], error, self._error)
         score = torch.where(found, match[:, 2], 0.0)
-        obs["state"] = torch.cat([self._error, score[:, None], self._previous_action], -1).float()
+        parts = [self._error, score[:, None]]
+        if self.with_scale:
+            self._log_scale_error = torch.where(found, match[:, 3].log() - self.desired_log_scale,
+                                                self._log_scale_error)
+            parts.append(self._log_scale_error[:, None])
+        obs["state"] = torch.cat([*parts, self._previous_action], -1).float()
         obs["matched_px"] = match[:, :2]
         return obs
 
