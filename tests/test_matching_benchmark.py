@@ -1,9 +1,12 @@
-"""The Table 1 benchmark's ground truth and statistics (rendering is exercised by the script)."""
+"""The benchmarks' ground truth and statistics: scenes (rendering is exercised by the script), zoomed
+scenes, real image pairs."""
 
+import cv2
 import numpy as np
 import pytest
 
-from pipeline.perception.benchmark import Frames, hits_of, target_component, wilson_interval
+from pipeline.perception.benchmark import Frames, hits_of, target_component, wilson_interval, zoom_frames
+from pipeline.perception.real_pairs import ImagePair, box_iou, load_pairs, score_matches
 
 
 def test_wilson_interval_known_values():
@@ -27,3 +30,68 @@ def test_hits_need_a_finite_point_inside_the_mask():
     frames = Frames(*(np.zeros(1),) * 3, np.repeat(mask, 4, 0), *(np.zeros(1),) * 4)
     predictions = np.array([[3.0, 2.0, 1], [5.99, 4.99, 1], [6.0, 3.0, 1], [np.nan, np.nan, 0]])
     assert hits_of(predictions, frames).tolist() == [True, True, False, False]
+
+
+# ---------------------------------------------------------------- zoomed frames
+def test_zoom_moves_the_mask_and_its_centroid_together():
+    mask = np.zeros((1, 64, 64), bool)
+    mask[0, 10:20, 40:50] = True
+    image = np.repeat(mask[..., None], 3, -1).astype(np.uint8) * 255
+    frames = Frames(np.zeros(1), image, np.zeros((1, 32, 32, 3), np.uint8), mask, np.array([[45.0, 15.0]]),
+                    *(np.zeros(1),) * 3)
+    zoomed, factors = zoom_frames(frames, 1.3, 1.3)
+    assert factors.tolist() == [1.3]
+    rows, cols = np.nonzero(zoomed.target_masks[0])
+    np.testing.assert_allclose(zoomed.centroids[0], [cols.mean() + 0.5, rows.mean() + 0.5], atol=0.6)
+    np.testing.assert_allclose(zoomed.centroids[0], (np.array([45.0, 15.0]) - 32) * 1.3 + 32)
+    assert abs(zoomed.target_masks[0].sum() / mask.sum() - 1.3 ** 2) < 0.15
+    assert (zoomed.images[0, ..., 0] > 127).sum() == pytest.approx(zoomed.target_masks[0].sum(), rel=0.1)
+
+
+# ---------------------------------------------------------------- real image pairs
+def write_pair(folder, number, frames, boxes, size=(40, 60)):
+    """Write pair ``number``'s two frames (label frm1/frm2, frame number) with boxes; images are noise."""
+    rng = np.random.default_rng(number)
+    for (label, frame), box in zip(frames, boxes):
+        stem = folder / f"pair{number:04d}_frm{label}_Seq_{frame:04d}"
+        cv2.imwrite(str(stem.with_suffix(".jpg")), rng.integers(0, 255, (*size, 3), dtype=np.uint8))
+        stem.with_suffix(".txt").write_text(",".join(str(v) for v in box) + "\n")
+
+
+def test_pairs_load_in_order_and_mislabelled_frames_keep_time_order(tmp_path):
+    write_pair(tmp_path, 2, [(1, 5), (2, 35)], [(1.5, 2.25, 10, 12), (3, 4, 10, 12)])
+    write_pair(tmp_path, 1, [(1, 80), (1, 50)], [(5, 5, 8, 9), (6, 6, 8, 9)])  # both called frm1: frame 50 first
+    pairs = load_pairs(tmp_path)
+    assert [p.name for p in pairs] == ["pair0001", "pair0002"]
+    assert pairs[0].template_box.tolist() == [6, 6, 8, 9] and pairs[0].true_box.tolist() == [5, 5, 8, 9]
+    assert pairs[1].template().shape == (12, 10, 3)  # rows round(2.25)..round(14.25), cols round(1.5)..round(11.5)
+    assert pairs[1].search_image.shape == (40, 60, 3)
+
+
+@pytest.mark.parametrize("problem, words", [("missing box", "is missing"), ("bad box", "x,y,w,h"),
+                                            ("one frame", "expected 2"), ("empty", "no pairNNNN")])
+def test_bad_pair_folders_say_what_is_wrong(tmp_path, problem, words):
+    if problem != "empty":
+        write_pair(tmp_path, 1, [(1, 1), (2, 31)], [(1, 1, 5, 5), (2, 2, 5, 5)])
+    if problem == "missing box":
+        (tmp_path / "pair0001_frm2_Seq_0031.txt").unlink()
+    elif problem == "bad box":
+        (tmp_path / "pair0001_frm2_Seq_0031.txt").write_text("1,2,3\n")
+    elif problem == "one frame":
+        (tmp_path / "pair0001_frm2_Seq_0031.jpg").unlink()
+    with pytest.raises((ValueError, FileNotFoundError), match=words):
+        load_pairs(tmp_path)
+    with pytest.raises(FileNotFoundError, match="not a folder"):
+        load_pairs(tmp_path / "nowhere")
+
+
+def test_iou_and_success_auc():
+    boxes = np.array([[10.0, 10, 20, 10]] * 3)
+    centres = np.array([[20.0, 15], [30.0, 15], [np.nan, np.nan]])  # exact, half a width off (on the edge), lost
+    iou = box_iou(centres, np.array([[20.0, 10]] * 3), boxes)
+    np.testing.assert_allclose(iou, [1.0, 1 / 3, 0.0])
+    pairs = [ImagePair("p", np.zeros((1, 1, 3), np.uint8), b, np.zeros((1, 1, 3), np.uint8), b) for b in boxes]
+    result = score_matches(centres, pairs)
+    # IoU 1 beats every threshold below 1 (20 of 21), IoU 1/3 those up to 0.3 (7 of 21), lost none
+    assert result["auc"] == pytest.approx((20 + 7) / 21 / 3)
+    assert result["hit_rate"] == pytest.approx(1 / 3)  # boxes are half-open: x = 30 lies outside [10, 30)

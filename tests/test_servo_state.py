@@ -13,35 +13,41 @@ from pipeline.perception.weights import seed_mobilenet_v2
 
 
 class DiscWorld(gym.Env):
-    """A stand-in for the task: a red disc on grey that moves opposite to the camera action;
-    ``fail`` is raised at step ``fail_step``. Same obs layout, same reward constants."""
+    """A stand-in for the task: a red disc (radius 9 px at the goal) on grey that moves opposite to
+    the camera action; with 3 action axes v_z > 0 (towards the table) enlarges it by 10 % per unit
+    step. ``fail`` is raised at step ``fail_step``. Same obs layout, same reward constants."""
 
-    E_THRESH, FAIL_RETURN, SIZE = 0.1, -200.0, 96
+    E_THRESH, FAIL_RETURN, SIZE, RADIUS = 0.1, -200.0, 96, 9.0
 
-    def __init__(self, fail_step: int = 5):
+    def __init__(self, fail_step: int = 5, action_dim: int = 2, start_radius: float = RADIUS):
         self.num_envs, self.device, self.fail_step = 1, torch.device("cpu"), fail_step
-        self.single_action_space = gym.spaces.Box(-1, 1, (2,), np.float32)
-        self.action_space = gym.spaces.Box(-1, 1, (1, 2), np.float32)
+        self.action_dim, self.start_radius = action_dim, start_radius
+        self.single_action_space = gym.spaces.Box(-1, 1, (action_dim,), np.float32)
+        self.action_space = gym.spaces.Box(-1, 1, (1, action_dim), np.float32)
         image = gym.spaces.Box(0, 255, (1, self.SIZE, self.SIZE, 3), np.uint8)
         self.observation_space = gym.spaces.Dict({"sensor_data": gym.spaces.Dict({"wrist": gym.spaces.Dict(
             {"rgb": image})}), "extra": gym.spaces.Dict({"goal_image": image})})
 
-    def _draw(self, centre) -> torch.Tensor:
+    def _draw(self, centre, radius: float) -> torch.Tensor:
         image = np.full((self.SIZE, self.SIZE, 3), 128, np.uint8)
-        cv2.circle(image, (int(round(centre[0])), int(round(centre[1]))), 9, (200, 30, 30), -1)
+        cv2.circle(image, (int(round(8 * (centre[0] - 0.5))), int(round(8 * (centre[1] - 0.5)))), int(round(8 * radius)),
+                   (200, 30, 30), -1, cv2.LINE_AA, shift=3)
         return torch.from_numpy(image)[None]
 
     def _obs(self) -> dict:
-        goal = self._draw((self.SIZE / 2, self.SIZE / 2))
-        return {"sensor_data": {"wrist": {"rgb": self._draw(self.centre)}},
+        goal = self._draw((self.SIZE / 2, self.SIZE / 2), self.RADIUS)
+        return {"sensor_data": {"wrist": {"rgb": self._draw(self.centre, self.radius)}},
                 "extra": {"goal_image": goal, "template": goal[:, 32:64, 32:64]}}
 
     def reset(self, *, seed=None, options=None):
-        self.centre, self.steps = np.array([80.0, 30.0]), 0
+        self.centre, self.radius, self.steps = np.array([80.0, 30.0]), self.start_radius, 0
         return self._obs(), {}
 
     def step(self, action):
-        self.centre -= 12 * np.asarray(action, dtype=float).reshape(2)
+        action = np.asarray(action, dtype=float).reshape(self.action_dim)
+        self.centre -= 12 * action[:2]
+        if self.action_dim == 3:
+            self.radius *= 1.1 ** action[2]
         self.steps += 1
         fail = torch.tensor([self.steps >= self.fail_step])
         return self._obs(), torch.tensor([-1.0]), fail, torch.tensor([False]), {"fail": fail}
@@ -101,3 +107,26 @@ def test_matcher_reward_follows_the_matcher_error_and_fail_return():
 def test_unknown_reward_source_is_refused():
     with pytest.raises(ValueError, match="reward_source"):
         ServoStateWrapper(DiscWorld(), matcher=make_matcher("pixel_ncc"), reward_source="oracle")
+
+
+@pytest.fixture(scope="module")
+def hncc():
+    seed_mobilenet_v2()
+    return make_matcher("hncc_mobilenet_v2")
+
+
+def test_three_axis_state_holds_the_log_scale_error(hncc):
+    env = ServoStateWrapper(DiscWorld(fail_step=50, action_dim=3, start_radius=DiscWorld.RADIUS / 1.25), matcher=hncc)
+    obs, _ = env.reset()
+    assert obs["state"].shape == (1, 7) and env.single_state_space.shape == (7,)  # e_x, e_y, gamma, e_s, a(t-1)
+    assert abs(float(obs["state"][0, 3]) - np.log(1 / 1.25)) < 0.08  # the disc looks 1.25x smaller than at the goal
+    torch.testing.assert_close(obs["state"][:, :2], torch.tensor([[32.0, -18.0]]) / 128, atol=0.02, rtol=0)
+    for _ in range(2):  # two unit steps towards the table: the disc grows by 1.1^2 = 1.21
+        obs, *_ = env.step(torch.tensor([[0.0, 0.0, 1.0]]))
+    assert abs(float(obs["state"][0, 3]) - np.log(1.21 / 1.25)) < 0.08
+    torch.testing.assert_close(obs["state"][:, 4:], torch.tensor([[0.0, 0.0, 1.0]]))
+
+
+def test_three_axis_state_needs_a_scale_estimating_matcher():
+    with pytest.raises(ValueError, match="estimates scale"):
+        ServoStateWrapper(DiscWorld(action_dim=3), matcher=make_matcher("pixel_ncc"))

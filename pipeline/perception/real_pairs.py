@@ -126,3 +126,24 @@ def run_on_pairs(matcher: TemplateMatcher, pairs: list[ImagePair]) -> dict:
     result = score_matches(np.stack(centres).astype(np.float64), pairs)
     result["ms_per_match"] = float(np.median(seconds) * 1e3)
     return result
+
+
+def success_plot(curves: dict[str, list[float]], path: Path, n_pairs: int) -> None:
+    """PNG of each method's success rate against the IoU threshold, its AUC in the legend."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, ax = plt.subplots(figsize=(5, 4))
+    for name, curve in curves.items():
+        ax.plot(IOU_THRESHOLDS, curve, marker=".", label=f"{name} (AUC {np.mean(curve):.3f})")
+    ax.set_xlabel("IoU threshold")
+    ax.set_ylabel("success rate")
+    ax.set_title(f"real image pairs ({n_pairs})", fontsize=9)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
