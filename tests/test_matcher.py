@@ -134,6 +134,21 @@ def test_cached_spectrum_ncc_equals_ncc_map():
     torch.testing.assert_close(one[2], ncc_map(features[2:], templates[:1])[0], atol=1e-5, rtol=0)
 
 
+def test_image_centred_ncc_is_the_cosine_after_removing_the_maps_channel_means():
+    generator = torch.Generator().manual_seed(1)
+    features = torch.rand(2, 5, 30, 34, generator=generator)
+    template = torch.rand(1, 5, 6, 8, generator=generator)
+    scores = FeatureMapNCC(features, "image").scores(TemplateSpectra(template, "image"))
+    for b in range(2):
+        mean = features[b:b + 1].mean((2, 3), keepdim=True)
+        window, kernel = features[b:b + 1] - mean, template - mean
+        numerator = torch.nn.functional.conv2d(window, kernel)[0, 0]
+        energy = torch.nn.functional.conv2d(window.square().sum(1, keepdim=True), torch.ones(1, 1, 6, 8))[0, 0]
+        torch.testing.assert_close(scores[b], numerator / torch.sqrt(energy * kernel.square().sum()), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="centring"):
+        FeatureMapNCC(features, "window").scores(TemplateSpectra(template, "image"))
+
+
 def test_tap_geometry_and_shapes():
     features = torchvision.models.mobilenet_v2().features
     assert [(t.receptive_field, t.stride) for t in (tap_geometry(features, m) for m in ("0", "4.conv.0", "7.conv.0"))] \
@@ -145,6 +160,15 @@ def test_tap_geometry_and_shapes():
     extractor = MultiTapExtractor(features, ("7.conv.0", "0"), (0.5,) * 3, (0.25,) * 3)
     maps = extractor(torch.zeros(2, 45, 70, 3, dtype=torch.uint8))
     assert [tuple(m.shape) for m in maps] == [(2, 192, 6, 9), (2, 32, 23, 35)]  # ceil(H / stride) cells
+
+
+def test_tapped_features_equal_the_truncated_backbone(cnn):
+    """Folding the BatchNorms and reading through a hook change nothing but rounding."""
+    features = torchvision.models.get_model("mobilenet_v2", weights=BACKBONES["mobilenet_v2"].weights).features
+    image = torch.from_numpy(textured_scene(18, 64))[None]
+    tapped = MultiTapExtractor(features, ("3",), (0.485, 0.456, 0.406), (0.229, 0.224, 0.225))(image)[0]
+    truncated = FeatureExtractor.from_torchvision("mobilenet_v2", depth=4)(image)
+    torch.testing.assert_close(tapped, truncated, atol=1e-3, rtol=1e-3)
 
 
 @pytest.mark.parametrize("row, col, h, w", [(40, 40, 32, 32), (101, 150, 32, 32), (190, 23, 48, 20), (0, 224, 32, 32),

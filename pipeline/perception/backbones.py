@@ -20,6 +20,7 @@ invariant features blur.
 VGG-16 keeps the paper's rule (its weights cannot be had here to measure).
 """
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -28,6 +29,7 @@ import torch.nn.functional as F
 import torchvision
 from torch import nn
 from torch.nn.modules.utils import _pair
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 from torchvision.models import MobileNet_V2_Weights, VGG16_Weights
 
 from pipeline.perception.weights import require_checkpoint
@@ -171,11 +173,23 @@ def tap_geometry(features: nn.Sequential, module: str) -> Tap:
     return Tap(module, receptive_field, stride)
 
 
+def _fold_batch_norms(module: nn.Module) -> nn.Module:
+    """Fold every eval-mode BatchNorm2d that follows a Conv2d in a Sequential into that convolution
+    (torch's ``fuse_conv_bn_eval``; the BN becomes an Identity, so module names and outputs stay)."""
+    for child in module.modules():
+        if isinstance(child, nn.Sequential):
+            for i in range(len(child) - 1):
+                if isinstance(child[i], nn.Conv2d) and isinstance(child[i + 1], nn.BatchNorm2d):
+                    child[i] = fuse_conv_bn_eval(child[i], child[i + 1])
+                    child[i + 1] = nn.Identity()
+    return module
+
+
 class MultiTapExtractor(FeatureExtractor):
     """uint8 (B, H, W, 3) images -> one feature map per tap, each (B, C_k, ceil(H/S_k), ceil(W/S_k)).
 
-    One forward pass through ``features`` up to the block of the deepest tap; forward hooks keep the
-    tapped outputs. Padding as in ``FeatureExtractor``, with the context of the widest receptive
+    One forward pass through ``features`` up to the block of the deepest tap (a copy, with each
+    BatchNorm folded into its convolution); forward hooks keep the tapped outputs. Padding as in ``FeatureExtractor``, with the context of the widest receptive
     field rounded up to whole cells of the coarsest tap, so every tap crops whole cells and cell
     (p, q) of tap k keeps its place at pixel (q, p) * S_k + const_k for every image size."""
 
@@ -185,7 +199,8 @@ class MultiTapExtractor(FeatureExtractor):
         last_block = max(int(tap.module.split(".")[0]) for tap in self.taps)
         coarsest = max(tap.stride for tap in self.taps)
         widest = max(tap.receptive_field for tap in self.taps)
-        super().__init__(features[:last_block + 1], coarsest, widest, pixel_mean, pixel_std, name)
+        super().__init__(_fold_batch_norms(copy.deepcopy(features[:last_block + 1]).eval()), coarsest, widest,
+                         pixel_mean, pixel_std, name)
         modules = dict(self.body.named_modules())
         self._outputs: dict[str, torch.Tensor] = {}
         for tap in self.taps:

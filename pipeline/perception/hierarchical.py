@@ -10,8 +10,11 @@ with fourth-block layers): NCC (Eq. 1) is computed on several depths of one back
   ``scales`` (bilinear, antialiased) and passed through the same taps; its spectra are kept per map
   size (``ncc.TemplateSpectra``), so a step costs one image forward pass plus, per tap and scale,
   one channel-summed spectrum product and one inverse FFT.
+- **Centring.** The shallow tap uses Eq. 1 (each window's channel means removed); deeper taps
+  remove the image's channel means instead (``ncc.CENTRINGS``), which keeps how strongly each
+  feature is present in a window - for deep features that is most of what they say.
 - **Fusion.** Each tap's NCC map is resampled (bilinear) onto the grid of the finest tap and the
-  maps are averaged with the tap weights, so the fused score is still an NCC in [-1, 1].
+  maps are averaged with the tap weights, so the fused score is still in [-1, 1].
 - **Peak.** Per scale, the fused map's peak (parabolic sub-cell refinement) is the match at that
   scale; the best-scoring scale wins. Its sigma, refined by a parabola through the peak scores of
   that scale and its neighbours in log sigma, is the scale estimate: the target's size in the
@@ -34,25 +37,29 @@ import torch.nn.functional as F
 
 from pipeline.perception.backbones import MultiTapExtractor
 from pipeline.perception.base import TemplateMatcher
-from pipeline.perception.ncc import FeatureMapNCC, TemplateSpectra, refined_peak
+from pipeline.perception.ncc import CENTRINGS, FeatureMapNCC, TemplateSpectra, refined_peak
 
 MIN_TEMPLATE_CELLS = 3
 
 
 @dataclass(frozen=True)
 class Hierarchy:
-    """A backbone's taps (module names inside its ``features``) and their fusion weights."""
+    """A backbone's taps (module names inside its ``features``), their fusion weights and each
+    tap's channel centring (``ncc.CENTRINGS``)."""
     taps: tuple[str, ...]
     weights: tuple[float, ...]
+    centrings: tuple[str, ...]
 
 
 HIERARCHIES = {
-    # stem (RF 3 px, stride 2), block 4's and block 7's ReLU6 expansions (RF 19 / 59 px, stride 4 / 8):
-    # the expansions keep far more than the linear block outputs (docs/design.md, Matcher).
-    "mobilenet_v2": Hierarchy(taps=("0", "4.conv.0", "7.conv.0"), weights=(1.0, 1.0, 1.0)),
+    # stem (RF 3 px, stride 2) with Eq. 1's window means; block 4's and block 7's ReLU6 expansions
+    # (RF 19 / 59 px, stride 4 / 8) centred by the image's channel means, weighted 2: measured on
+    # the KTM real pairs (docs/design.md, Matcher).
+    "mobilenet_v2": Hierarchy(taps=("0", "4.conv.0", "7.conv.0"), weights=(1.0, 2.0, 2.0),
+                              centrings=("window", "image", "image")),
     # Deep-DIM's choice translated to VGG-16: conv1_2, conv4_1 and conv4_2 (after their ReLUs). Untested
     # here: its weights cannot be had on this machine.
-    "vgg16": Hierarchy(taps=("3", "18", "20"), weights=(1.0, 1.0, 1.0)),
+    "vgg16": Hierarchy(taps=("3", "18", "20"), weights=(1.0, 2.0, 2.0), centrings=("window", "image", "image")),
 }
 
 DEFAULT_SCALES = tuple(round(2 ** (k / 4), 4) for k in range(-2, 3))
@@ -88,20 +95,25 @@ class HierarchicalNCCMatcher(TemplateMatcher):
     estimates_scale = True
 
     def __init__(self, backbone: str | MultiTapExtractor = "mobilenet_v2", weights: tuple[float, ...] | None = None,
-                 scales: tuple[float, ...] = DEFAULT_SCALES, min_template_side: int = 32,
-                 device: str | torch.device = "cpu", download: bool = False):
-        """backbone: a key of HIERARCHIES (its taps and weights) or a ready MultiTapExtractor;
-        weights: fusion weight per tap (default: the hierarchy's, or equal); scales: template resize
-        factors, 1.0 among them; min_template_side: px below which templates and images are enlarged."""
+                 centrings: tuple[str, ...] | None = None, scales: tuple[float, ...] = DEFAULT_SCALES,
+                 min_template_side: int = 32, device: str | torch.device = "cpu", download: bool = False):
+        """backbone: a key of HIERARCHIES (its taps, weights, centrings) or a ready MultiTapExtractor;
+        weights: fusion weight per tap (default: the hierarchy's, or equal); centrings: per tap,
+        ``"window"`` (Eq. 1) or ``"image"`` (default: the hierarchy's, or all ``"window"``); scales:
+        template resize factors; min_template_side: px below which templates and images are enlarged."""
         if isinstance(backbone, str):
             if backbone not in HIERARCHIES:
                 raise ValueError(f"no tap hierarchy for {backbone!r}; choose from {sorted(HIERARCHIES)}")
             hierarchy = HIERARCHIES[backbone]
             backbone = MultiTapExtractor.from_torchvision(backbone, hierarchy.taps, download=download)
-            weights = weights or hierarchy.weights
+            weights, centrings = weights or hierarchy.weights, centrings or hierarchy.centrings
         weights = tuple(weights or (1.0,) * len(backbone.taps))
+        centrings = tuple(centrings or ("window",) * len(backbone.taps))
         if len(weights) != len(backbone.taps) or min(weights) < 0 or sum(weights) <= 0:
             raise ValueError(f"need one non-negative weight per tap ({len(backbone.taps)}), got {weights}")
+        if len(centrings) != len(backbone.taps) or not set(centrings) <= set(CENTRINGS):
+            raise ValueError(f"need one centring per tap ({len(backbone.taps)}) from {CENTRINGS}, got {centrings}")
+        self.centrings = centrings
         if not scales or min(scales) <= 0:
             raise ValueError(f"scales must be positive template resize factors, got {scales}")
         self.device = torch.device(device)
@@ -126,7 +138,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         spectra = []
         for size in sizes:
             features = self.extractor(resize_images(templates, size))
-            spectra.append([TemplateSpectra(features[k]) for k in taps])
+            spectra.append([TemplateSpectra(features[k], self.centrings[k]) for k in taps])
         return PreparedTemplates(len(templates), (h, w), enlarge, taps, sizes, spectra)
 
     def template_shape(self, prepared: PreparedTemplates) -> tuple[int, int, int]:
@@ -139,7 +151,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         if prepared.enlarge > 1:
             images = resize_images(images, tuple(round(n * prepared.enlarge) for n in images.shape[1:3]))
         features = self.extractor(images)
-        maps = {k: FeatureMapNCC(features[k]) for k in prepared.taps}
+        maps = {k: FeatureMapNCC(features[k], self.centrings[k]) for k in prepared.taps}
         strides = [self.extractor.taps[k].stride for k in prepared.taps]
         fine = min(strides)
         weights = torch.tensor([self.weights[k] for k in prepared.taps])

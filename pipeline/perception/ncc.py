@@ -83,44 +83,80 @@ def refined_peak(scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
     return row + offset(up, down, row_inside), col + offset(left, right, col_inside), peak
 
 
-class TemplateSpectra:
-    """Zero-mean templates (B, C, h, w) ready for ``FeatureMapNCC``: their energy, and their FFT per
-    map size, computed on first use and kept (a template is fixed over an episode, the map size too)."""
+CENTRINGS = ("window", "image")
+"""How ``FeatureMapNCC`` centres each channel: ``"window"`` subtracts the mean over each window
+(Eq. 1, as ``ncc_map`` and cv2's TM_CCOEFF_NORMED); ``"image"`` subtracts the channel's mean over
+the whole image map, from both the window and the template, so a window whose channel is more (or
+less) active than the template's also scores lower (a centred cosine similarity)."""
 
-    def __init__(self, template: torch.Tensor):
-        self.centred = template.float() - template.float().mean((2, 3), keepdim=True)
-        self.energy = self.centred.square().sum((1, 2, 3)).double()[:, None, None]  # (B, 1, 1)
-        self.shape = tuple(template.shape[-2:])
+
+class TemplateSpectra:
+    """Templates (B, C, h, w) ready for ``FeatureMapNCC``: their FFT per map size, computed on first
+    use and kept (a template is fixed over an episode, the map size too), and their energy.
+
+    ``"window"`` centring keeps the templates minus their own channel means; ``"image"`` keeps them
+    raw with their channel sums, the centring by the image's means being applied per image."""
+
+    def __init__(self, template: torch.Tensor, centring: str = "window"):
+        if centring not in CENTRINGS:
+            raise ValueError(f"centring must be one of {CENTRINGS}, got {centring!r}")
+        template = template.float()
+        self.centring, self.shape = centring, tuple(template.shape[-2:])
+        if centring == "window":
+            self.values = template - template.mean((2, 3), keepdim=True)
+        else:
+            self.values = template
+            self.channel_sums = template.sum((2, 3)).double()  # (B, C)
+        self.square_sum = self.values.square().sum((1, 2, 3)).double()  # (B,)
         self._spectra: dict[tuple[int, int], torch.Tensor] = {}
 
     def spectrum(self, size: tuple[int, int]) -> torch.Tensor:
         """rfft2 of the zero-padded templates at map size (H, W) -> (B, C, H, W // 2 + 1) complex."""
         if size not in self._spectra:
-            self._spectra[size] = torch.fft.rfft2(self.centred, s=size)
+            self._spectra[size] = torch.fft.rfft2(self.values, s=size)
         return self._spectra[size]
 
 
 class FeatureMapNCC:
-    """NCC (Eq. 1) of any number of templates against one batch of feature maps (B, C, H, W).
+    """NCC of any number of templates against one batch of feature maps (B, C, H, W), channels summed.
 
-    The same quantity as ``ncc_map`` (per-channel window means, channels summed), organised so that
-    the map's FFT and its float64 summed-area tables are computed once per image and shared by every
-    template scale: the numerator is one channel-summed product of spectra and one inverse FFT per
-    template, the window sums and energies are four look-ups in the summed-area tables."""
+    With ``"window"`` centring the same quantity as ``ncc_map`` (Eq. 1), organised so that the map's
+    FFT and its float64 summed-area tables are computed once per image and shared by every template
+    scale: the numerator is one channel-summed product of spectra and one inverse FFT per template,
+    the window sums and energies are four look-ups in the summed-area tables. ``"image"`` centring
+    (see ``CENTRINGS``) needs only single-channel tables: with the map centred by its channel means
+    mu, sum (x - mu)(t - mu) = x~ * t - sum_c mu_c (window sum of x~_c)."""
 
-    def __init__(self, features: torch.Tensor):
-        self.size = tuple(features.shape[-2:])
-        features = features.float() - features.float().mean((2, 3), keepdim=True)
+    def __init__(self, features: torch.Tensor, centring: str = "window"):
+        if centring not in CENTRINGS:
+            raise ValueError(f"centring must be one of {CENTRINGS}, got {centring!r}")
+        self.size, self.centring = tuple(features.shape[-2:]), centring
+        features = features.float()
+        self.mean = features.mean((2, 3), keepdim=True)
+        features = features - self.mean
         self.spectrum = torch.fft.rfft2(features)
-        self.channel_integral = integral_image(features)  # (B, C, H+1, W+1)
         self.energy_integral = integral_image(features.square().sum(1))  # (B, H+1, W+1)
+        if centring == "window":
+            self.channel_integral = integral_image(features)  # (B, C, H+1, W+1)
+        else:
+            self.mean_weighted_integral = integral_image((features * self.mean).sum(1))  # (B, H+1, W+1)
 
     def scores(self, templates: TemplateSpectra) -> torch.Tensor:
         """(B, H-h+1, W-w+1) NCC; a batch of one template is compared with every map."""
+        if templates.centring != self.centring:
+            raise ValueError(f"templates prepared for {templates.centring!r} centring, map for {self.centring!r}")
         (height, width), (h, w) = self.size, templates.shape
         correlation = torch.fft.irfft2((self.spectrum * templates.spectrum(self.size).conj()).sum(1), s=self.size)
         numerator = correlation[..., :height - h + 1, :width - w + 1]
-        window_energy = (window_sum(self.energy_integral, h, w)
-                         - window_sum(self.channel_integral, h, w).square().sum(1) / (h * w))
-        floor = FLAT_WINDOW_EPS * templates.energy
-        return (numerator / torch.sqrt(window_energy.clamp_min(0).maximum(floor) * templates.energy)).float()
+        window_energy = window_sum(self.energy_integral, h, w)
+        if self.centring == "window":
+            window_energy = window_energy - window_sum(self.channel_integral, h, w).square().sum(1) / (h * w)
+            template_energy = templates.square_sum
+        else:
+            numerator = numerator - window_sum(self.mean_weighted_integral, h, w)
+            mean = self.mean.double()[:, :, 0, 0]  # (B, C)
+            template_energy = (templates.square_sum - 2 * (mean * templates.channel_sums).sum(1)
+                               + h * w * mean.square().sum(1))
+        template_energy = template_energy[:, None, None]
+        floor = FLAT_WINDOW_EPS * template_energy
+        return (numerator / torch.sqrt(window_energy.clamp_min(0).maximum(floor) * template_energy)).float()
