@@ -99,9 +99,9 @@ def main_pairs(args, config: dict) -> None:
                          for k in ("auc", "hit_rate", "ms_per_match")}
         print(f"{name}: success AUC {methods[name]['auc']:.3f}, centre in box {methods[name]['hit_rate']:.3f}, "
               f"{methods[name]['ms_per_match']:.1f} ms per match")
-    success_plot({n: r["success_curve"] for n, r in results.items()}, args.out / "success.png", len(pairs))
     write_json(args.out / "results.json", dict(config=config, n_pairs=len(pairs), skipped=skipped, methods={
         n: {k: v for k, v in r.items() if k != "iou"} | {"iou": r["iou"].round(4).tolist()} for n, r in results.items()}))
+    success_plot({n: r["success_curve"] for n, r in results.items()}, args.out / "success.png", len(pairs))
     print(json.dumps({"methods": methods}))
 
 
@@ -136,11 +136,11 @@ def main() -> None:
 
     table = markdown_table(summaries)
     (args.out / "table.md").write_text(f"{len(frames)} frames, {args.threads} threads, device {args.device}\n\n{table}")
-    cnn_first = sorted(predictions, key=lambda n: not n.startswith(DEEP_PREFIXES))
-    example_grid(frames, {n: predictions[n] for n in cnn_first}, args.out / "examples.png", args.examples)
     write_json(args.out / "results.json", dict(config=config, n_frames=len(frames), rejected_frames=rejected,
                                                skipped=skipped, methods=summaries))
     print(table)
+    cnn_first = sorted(predictions, key=lambda n: not n.startswith(DEEP_PREFIXES))
+    example_grid(frames, {n: predictions[n] for n in cnn_first}, args.out / "examples.png", args.examples)
     print(json.dumps({"methods": {n: {"match_rate": round(s["match_rate"], 4), "ms_per_match": round(s["ms_per_match"], 2)}
                                   for n, s in summaries.items()}}))
 

@@ -187,7 +187,7 @@ def test_hncc_estimates_the_targets_scale(hncc, factor):
     template = cv2.resize(image[100:100 + side, 80:80 + side], (32, 32), interpolation=cv2.INTER_AREA)
     x, y, _, sigma = hncc.match_with_scale(torch.from_numpy(image)[None], torch.from_numpy(template)[None])[0].tolist()
     assert abs(x - (80 + side / 2)) < 2 and abs(y - (100 + side / 2)) < 2
-    assert abs(np.log(sigma / factor)) < 0.08
+    assert abs(np.log(sigma / factor)) < 0.1  # within about half a step (2^(1/4)) of the scale grid
 
 
 def test_hncc_batched_equals_unbatched_and_broadcasts(hncc):
