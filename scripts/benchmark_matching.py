@@ -34,6 +34,7 @@ from pipeline.perception.benchmark import (Frames, batched_ms_per_image, example
                                            render_frames, run_method, summarise, write_json, zoom_frames)
 from pipeline.perception.real_pairs import load_pairs, run_on_pairs, success_plot  # noqa: E402
 from pipeline.perception.weights import MissingWeightsError  # noqa: E402
+from tasks.visual_servo import VARIANTS  # noqa: E402
 
 
 def parse_args() -> argparse.Namespace:
@@ -43,8 +44,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--same-colour-prob", type=float, default=0.0,
                         help="probability that a distractor copies the target's colour (look-alike stress test)")
     parser.add_argument("--first-seed", type=int, default=0)
-    parser.add_argument("--variant", default=None,
-                        help="task variant passed to gym.make (e.g. realistic); default: the task's default scenes")
+    parser.add_argument("--variant", default="default", choices=VARIANTS,
+                        help="task variant passed to gym.make (design.md 'Task variants')")
     parser.add_argument("--zoom", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
                         help="zoom each servo image about its centre by a factor drawn uniformly from [LOW, HIGH] "
                              "(a synthetic camera-height change; the template keeps its scale)")
@@ -66,9 +67,8 @@ def load_or_render(args) -> tuple[Frames, int | None]:
         frames = Frames.load(args.frames)
         if len(frames) >= args.scenes:
             return frames, None
-    task_kwargs = {} if args.variant is None else dict(variant=args.variant)
     frames, rejected = render_frames(args.scenes, args.distractors, args.first_seed, args.same_colour_prob,
-                                     **task_kwargs)
+                                     variant=args.variant)
     if args.frames is not None:
         frames.save(args.frames)
     return frames, rejected

@@ -7,6 +7,8 @@ method, one layer), ``hncc_<backbone>`` (hierarchical: NCC fused over several de
 over template scales, with a scale estimate) or a baseline ``sift``, ``orb``, ``pixel_ncc``.
 """
 
+from typing import Literal
+
 from pipeline.perception.backbones import BACKBONES
 from pipeline.perception.base import TemplateMatcher
 from pipeline.perception.classical import KeypointMatcher, PixelNCCMatcher
@@ -15,6 +17,8 @@ from pipeline.perception.hierarchical import HIERARCHIES, HierarchicalNCCMatcher
 
 DEFAULT_MATCHER = "cnn_mobilenet_v2"
 MATCHER_NAMES = ("sift", "orb", "pixel_ncc", *(f"cnn_{b}" for b in BACKBONES), *(f"hncc_{b}" for b in HIERARCHIES))
+MatcherName = Literal[MATCHER_NAMES]
+"""A matcher name, as a type (command lines list the choices)."""
 
 
 def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
@@ -31,5 +35,5 @@ def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
     raise ValueError(f"unknown matcher {name!r}; choose from {MATCHER_NAMES}")
 
 
-__all__ = ["DEFAULT_MATCHER", "MATCHER_NAMES", "DeepNCCMatcher", "HierarchicalNCCMatcher", "KeypointMatcher",
-           "PixelNCCMatcher", "TemplateMatcher", "make_matcher"]
+__all__ = ["DEFAULT_MATCHER", "MATCHER_NAMES", "MatcherName", "DeepNCCMatcher", "HierarchicalNCCMatcher",
+           "KeypointMatcher", "PixelNCCMatcher", "TemplateMatcher", "make_matcher"]
