@@ -55,6 +55,8 @@ def parse_args() -> argparse.Namespace:
                         help="CNN methods whose weights are missing are skipped with a note")
     parser.add_argument("--threads", type=int, default=2, help="torch and OpenCV threads")
     parser.add_argument("--device", default="cpu", help="device of the CNN matchers")
+    parser.add_argument("--hncc-scales", type=float, nargs="+", default=None,
+                        help="template scales of the hncc_* matchers (default: theirs; 1.0 = no scale search)")
     parser.add_argument("--frames", type=Path, default=None,
                         help="npz cache of rendered frames: loaded if it exists (and has --scenes frames), else written")
     parser.add_argument("--examples", type=int, default=8, help="rows of the example grid")
@@ -77,10 +79,13 @@ def load_or_render(args) -> tuple[Frames, int | None]:
 DEEP_PREFIXES = ("cnn_", "hncc_")
 
 
-def build_matcher(name: str, device: str, skipped: dict) -> TemplateMatcher | None:
+def build_matcher(name: str, args, skipped: dict) -> TemplateMatcher | None:
     """The matcher called ``name``, or None (noted in ``skipped``) if its weights are missing."""
+    kwargs = dict(device=args.device) if name.startswith(DEEP_PREFIXES) else {}
+    if name.startswith("hncc_") and args.hncc_scales:
+        kwargs["scales"] = tuple(args.hncc_scales)
     try:
-        return make_matcher(name, device=device) if name.startswith(DEEP_PREFIXES) else make_matcher(name)
+        return make_matcher(name, **kwargs)
     except MissingWeightsError as error:
         skipped[name] = str(error)
         print(f"skipping {name}: {error}", file=sys.stderr)
@@ -92,7 +97,7 @@ def main_pairs(args, config: dict) -> None:
     pairs = load_pairs(args.pairs)
     results, methods, skipped = {}, {}, {}
     for name in args.methods:
-        if (matcher := build_matcher(name, args.device, skipped)) is None:
+        if (matcher := build_matcher(name, args, skipped)) is None:
             continue
         results[name] = run_on_pairs(matcher, pairs)
         methods[name] = {k: round(results[name][k], 4 if k != "ms_per_match" else 2)
@@ -125,7 +130,7 @@ def main() -> None:
         frames, zoom = zoom_frames(frames, *args.zoom, seed=args.first_seed)
     summaries, predictions, skipped = {}, {}, {}
     for name in args.methods:
-        if (matcher := build_matcher(name, args.device, skipped)) is None:
+        if (matcher := build_matcher(name, args, skipped)) is None:
             continue
         result = run_method(matcher, frames)
         summaries[name] = summarise(result, frames, zoom)
