@@ -25,19 +25,26 @@ import torch
 from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
 import tasks
-from pipeline.perception import DEFAULT_MATCHER
+from pipeline.perception import DEFAULT_MATCHER, SCALE_MATCHER
 from pipeline.perception.servo_state import ServoStateWrapper
+from tasks.visual_servo import CONTROL_MODES
 
 SIM_BACKENDS = ("physx_cpu", "physx_cuda")
 
 
-def make_servo_env(matcher: str = DEFAULT_MATCHER, *, variant: str = "default", num_envs: int = 1,
+def default_matcher(variant: str = "default", control_mode: str | None = None) -> str:
+    """``DEFAULT_MATCHER`` for 2-axis actions; ``SCALE_MATCHER`` for 3-axis ones, whose state holds
+    the scale error."""
+    return SCALE_MATCHER if (control_mode or CONTROL_MODES[variant]) == "pd_tool_vel_z" else DEFAULT_MATCHER
+
+
+def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_envs: int = 1,
                    sim_backend: str = "physx_cpu", num_distractors: int = 4, reward_source: str = "true",
                    obs_mode: str = "rgb", matcher_device: str | None = None, **task_kwargs):
     """The servo task with the matcher state (see the module docstring).
 
     Args:
-        matcher: matcher name (``pipeline.perception.MATCHER_NAMES``).
+        matcher: matcher name (``pipeline.perception.MATCHER_NAMES``); None: ``default_matcher``.
         variant: task variant (``tasks.VARIANTS``).
         num_envs: parallel scenes.
         sim_backend: ``physx_cpu`` or ``physx_cuda``.
@@ -49,6 +56,7 @@ def make_servo_env(matcher: str = DEFAULT_MATCHER, *, variant: str = "default", 
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     if sim_backend not in SIM_BACKENDS:
         raise ValueError(f"sim_backend must be one of {SIM_BACKENDS}, got {sim_backend!r}")
+    matcher = matcher or default_matcher(variant, task_kwargs.get("control_mode"))
     kwargs = dict(matcher=matcher, variant=variant, num_distractors=num_distractors, reward_source=reward_source,
                   obs_mode=obs_mode, **task_kwargs)
     if sim_backend == "physx_cpu" and num_envs > 1:
@@ -61,7 +69,7 @@ def _wrapped_task(matcher: str, reward_source: str, matcher_device: str | None =
     from pipeline.perception import make_matcher
 
     env = gym.make(tasks.ENV_ID, **task_kwargs)
-    deep = {"device": matcher_device} if matcher_device and matcher.startswith("cnn_") else {}
+    deep = {"device": matcher_device} if matcher_device and matcher.startswith(("cnn_", "hncc_")) else {}
     return ServoStateWrapper(env, matcher=make_matcher(matcher, **deep), reward_source=reward_source)
 
 

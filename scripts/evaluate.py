@@ -24,7 +24,7 @@ import tyro  # noqa: E402
 
 from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, controller_factory, evaluate,  # noqa: E402
                                  evaluate_on_ray, make_controller, markdown_table)
-from pipeline.perception import DEFAULT_MATCHER, MatcherName  # noqa: E402
+from pipeline.perception import MatcherName  # noqa: E402
 from pipeline.distributed import with_ray_default  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
 from pipeline.viz import pick_frames, save_servo_strip  # noqa: E402
@@ -43,8 +43,8 @@ class EvalArgs:
     """Held-out episodes per controller."""
     seed_offset: int = EVAL_SEED_OFFSET
     """First held-out seed."""
-    matcher: MatcherName = DEFAULT_MATCHER
-    """Matcher producing the state s(t)."""
+    matcher: MatcherName | None = None
+    """Matcher producing the state s(t) (None: the variant's default, see train_sac.py --help)."""
     variant: Variant = "default"
     """Task variant."""
     num_envs: int = 1

@@ -17,9 +17,9 @@ import torch
 
 from pipeline.data.schema import environment_state_from_obs, wrist_image_from_obs
 from pipeline.expert import MinkExpert, inject_noise
-from pipeline.perception import DEFAULT_MATCHER, MatcherName
+from pipeline.perception import MatcherName
 from pipeline.rollout import Episode, Step, run_episodes
-from pipeline.servo_env import make_servo_env
+from pipeline.servo_env import default_matcher, make_servo_env
 from tasks import Variant
 from tasks.visual_servo import CONTROL_MODES
 
@@ -28,8 +28,9 @@ from tasks.visual_servo import CONTROL_MODES
 class CollectConfig:
     """What defines a recorded frame (checked again on ``--resume``)."""
 
-    matcher: MatcherName = DEFAULT_MATCHER
-    """Matcher that produces ``observation.state``."""
+    matcher: MatcherName | None = None
+    """Matcher that produces ``observation.state`` (None: cnn_mobilenet_v2 for 2-axis actions,
+    hncc_mobilenet_v2 for 3-axis ones, whose state holds the scale error)."""
     variant: Variant = "default"
     """Task variant (``tasks.VARIANTS``)."""
     noise: float = 0.0
@@ -49,7 +50,8 @@ class CollectConfig:
     def data_settings(self) -> dict:
         """The settings that define what a recorded frame means (all of them): a resumed collection
         must use the dataset's (``DemoWriter(settings=...)``)."""
-        return asdict(self)
+        return asdict(self) | dict(matcher=self.matcher or default_matcher(self.variant, self.control_mode),
+                                   control_mode=self.control_mode or CONTROL_MODES[self.variant])
 
 
 class DartExpert:

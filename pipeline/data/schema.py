@@ -39,8 +39,9 @@ def action_names(num_axes: int) -> list[str]:
 
 
 def default_state_names(num_axes: int) -> list[str]:
-    """s(t) = (e_x, e_y, gamma, a(t-1)): matched error, NCC peak score, previous action."""
-    return ["e_x", "e_y", "gamma"] + [f"a_prev_{n[2:]}" for n in action_names(num_axes)]
+    """s(t) = (e_x, e_y, gamma, a(t-1)): matched error, NCC peak score, previous action; with 3 axes
+    also the scale error e_s after gamma (``ServoStateWrapper``)."""
+    return ["e_x", "e_y", "gamma"] + ["e_s"] * (num_axes == 3) + [f"a_prev_{n[2:]}" for n in action_names(num_axes)]
 
 
 def servo_features(num_axes: int = 2, state_names: list[str] | None = None,

@@ -16,6 +16,8 @@ from pipeline.perception.deep_ncc import DeepNCCMatcher
 from pipeline.perception.hierarchical import HIERARCHIES, HierarchicalNCCMatcher
 
 DEFAULT_MATCHER = "cnn_mobilenet_v2"
+SCALE_MATCHER = "hncc_mobilenet_v2"
+"""The matcher used where the state needs the scale error (3-axis actions): it estimates scale."""
 MATCHER_NAMES = ("sift", "orb", "pixel_ncc", *(f"cnn_{b}" for b in BACKBONES), *(f"hncc_{b}" for b in HIERARCHIES))
 MatcherName = Literal[MATCHER_NAMES]
 """A matcher name, as a type (command lines list the choices)."""
@@ -35,5 +37,5 @@ def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
     raise ValueError(f"unknown matcher {name!r}; choose from {MATCHER_NAMES}")
 
 
-__all__ = ["DEFAULT_MATCHER", "MATCHER_NAMES", "MatcherName", "DeepNCCMatcher", "HierarchicalNCCMatcher",
+__all__ = ["DEFAULT_MATCHER", "MATCHER_NAMES", "SCALE_MATCHER", "MatcherName", "DeepNCCMatcher", "HierarchicalNCCMatcher",
            "KeypointMatcher", "PixelNCCMatcher", "TemplateMatcher", "make_matcher"]

@@ -33,7 +33,7 @@ import torch
 from tqdm import tqdm
 
 from pipeline.evaluation import EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate
-from pipeline.perception import DEFAULT_MATCHER, MatcherName
+from pipeline.perception import MatcherName
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
 from pipeline.rl.sac import SACAgent, SACConfig
 from pipeline.rollout import Episode, Step, run_episodes
@@ -82,8 +82,9 @@ class TrainConfig:
     """Online training episodes (training episode i uses seed TRAIN_SEED_OFFSET + i)."""
     seed: int = 0
     """Seed of the networks and of all sampling."""
-    matcher: MatcherName = DEFAULT_MATCHER
-    """Matcher producing the state s(t)."""
+    matcher: MatcherName | None = None
+    """Matcher producing the state s(t) (None: cnn_mobilenet_v2 for 2-axis actions, hncc_mobilenet_v2
+    for 3-axis ones)."""
     variant: Variant = "default"
     """Task variant (``tasks.VARIANTS``)."""
     num_distractors: int = 4
