@@ -11,13 +11,10 @@ For a 32x32 template this gives VGG-16 conv3_2 (+ReLU; RF 32, S 4, 256 channels)
 ``features[:4]`` (RF 19, S 4, 24 channels).
 
 ``BACKBONES[name].depth`` may override the rule with a measured choice. MobileNetV2 uses its stem
-(``features[:1]``: conv 3x3/2 + BN + ReLU6, RF 3, S 2, 32 channels): on 500 benchmark scenes
-(``scripts/benchmark_matching.py``) it matched 88.4 % of frames against 82.6 % for the rule's
-``features[:4]``, 83.4-87.2 % for the taps tried in between (block outputs, ReLU6 expansions) and
-74.4 % for stride 8. Our objects are untextured primitives and most scenes hold a distractor of
-the target's colour or kind; what tells them apart is fine outline and size, which deeper, more
-invariant features blur.
-VGG-16 keeps the paper's rule (its weights cannot be had here to measure).
+(``features[:1]``: conv 3x3/2 + BN + ReLU6, RF 3, S 2, 32 channels), which matched best of the
+taps tried on the look-alike benchmark scenes (figures in docs/design.md, "Matcher"): on
+untextured primitives what tells look-alikes apart is fine outline and size, which deeper, more
+invariant features blur. VGG-16 keeps the paper's rule (its weights cannot be had here to measure).
 """
 
 import copy
