@@ -14,18 +14,18 @@ env that renders every step) is measured in the same run, so ``step_vs_raw_rende
 that survives a noisy machine.
 """
 
-import argparse
 import json
 import time
+from dataclasses import dataclass
 
 import _runtime_env  # noqa: F401  (before torch)
 
-import gymnasium as gym
-import numpy as np
-import torch
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import tyro  # noqa: E402
 
-import tasks
-from tasks.visual_servo import VARIANTS
+import tasks  # noqa: E402
 
 
 def timed(fn, repeats: int) -> float:
@@ -128,15 +128,24 @@ def paired(variants: list[str], args, rounds: int = 300, reset_every: int = 30) 
     return result
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--variant", nargs="+", choices=VARIANTS, default=["default"],
-                        help="task variant(s) to measure, in this order, in one run")
-    parser.add_argument("--steps", type=int, default=400, help="env steps to time")
-    parser.add_argument("--resets", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    args = parser.parse_args()
+@dataclass
+class BenchArgs:
+    variant: tuple[tasks.Variant, ...] = ("default",)
+    """Task variant(s) to measure, in this order, in one run."""
+    steps: int = 400
+    """Env steps to time per variant."""
+    resets: int = 10
+    """Resets to time per variant."""
+    seed: int = 0
+    """Seed of the first episode."""
+    threads: int = 2
+    """Torch CPU threads."""
+    verbose: bool = False
+    """Let third-party warnings and logs through."""
+
+
+def main(argv=None):
+    args = tyro.cli(BenchArgs, args=argv, description=__doc__)
     torch.set_num_threads(args.threads)
     results = {}
     for variant in args.variant:

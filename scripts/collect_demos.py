@@ -77,7 +77,7 @@ def main(argv=None) -> dict:
     config = args.data
     torch.set_num_threads(1 if args.num_envs > 1 else 2)  # workers have one thread each
     try:
-        writer = DemoWriter(args.root, args.repo_id, num_axes=3 if config.control_mode == "pd_tool_vel_z" else 2,
+        writer = DemoWriter(args.root, args.repo_id, num_axes=config.num_axes,
                             resume=args.resume, overwrite=args.overwrite, settings=config.data_settings(),
                             run_info=dict(args=json.loads(json.dumps(asdict(args), default=str))))
     except (OSError, ValueError) as error:  # exists / not a directory / schema / settings / damaged

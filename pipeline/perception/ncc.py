@@ -12,10 +12,19 @@ FLAT_WINDOW_EPS = 1e-6
 """A window whose centred energy is below this fraction of the template's gets a score near 0."""
 
 
+def integral_image(x: torch.Tensor) -> torch.Tensor:
+    """float64 summed-area table of x (..., H, W) -> (..., H+1, W+1), zero first row and column."""
+    return F.pad(x.double().cumsum(-1).cumsum(-2), (1, 0, 1, 0))
+
+
+def window_sum(integral: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """Sums over every h x w window from a summed-area table (..., H+1, W+1) -> (..., H-h+1, W-w+1)."""
+    return integral[..., h:, w:] - integral[..., :-h, w:] - integral[..., h:, :-w] + integral[..., :-h, :-w]
+
+
 def box_sum(x: torch.Tensor, h: int, w: int) -> torch.Tensor:
     """Sum of x (B, H, W) over every h x w window -> (B, H-h+1, W-w+1), via a float64 integral image."""
-    integral = F.pad(x.double().cumsum(-1).cumsum(-2), (1, 0, 1, 0))
-    return integral[..., h:, w:] - integral[..., :-h, w:] - integral[..., h:, :-w] + integral[..., :-h, :-w]
+    return window_sum(integral_image(x), h, w)
 
 
 def ncc_map(features: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
@@ -72,3 +81,82 @@ def refined_peak(scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torc
     left = scores[index, row, (col - 1).clamp(min=0)]
     right = scores[index, row, (col + 1).clamp(max=width - 1)]
     return row + offset(up, down, row_inside), col + offset(left, right, col_inside), peak
+
+
+CENTRINGS = ("window", "image")
+"""How ``FeatureMapNCC`` centres each channel: ``"window"`` subtracts the mean over each window
+(Eq. 1, as ``ncc_map`` and cv2's TM_CCOEFF_NORMED); ``"image"`` subtracts the channel's mean over
+the whole image map, from both the window and the template, so a window whose channel is more (or
+less) active than the template's also scores lower (a centred cosine similarity)."""
+
+
+class TemplateSpectra:
+    """Templates (B, C, h, w) ready for ``FeatureMapNCC``: their FFT per map size, computed on first
+    use and kept (a template is fixed over an episode, the map size too), and their energy.
+
+    ``"window"`` centring keeps the templates minus their own channel means; ``"image"`` keeps them
+    raw with their channel sums, the centring by the image's means being applied per image."""
+
+    def __init__(self, template: torch.Tensor, centring: str = "window"):
+        if centring not in CENTRINGS:
+            raise ValueError(f"centring must be one of {CENTRINGS}, got {centring!r}")
+        template = template.float()
+        self.centring, self.shape = centring, tuple(template.shape[-2:])
+        if centring == "window":
+            self.values = template - template.mean((2, 3), keepdim=True)
+        else:
+            self.values = template
+            self.channel_sums = template.sum((2, 3)).double()  # (B, C)
+        self.square_sum = self.values.square().sum((1, 2, 3)).double()  # (B,)
+        self._spectra: dict[tuple[int, int], torch.Tensor] = {}
+
+    def spectrum(self, size: tuple[int, int]) -> torch.Tensor:
+        """rfft2 of the zero-padded templates at map size (H, W) -> (B, C, H, W // 2 + 1) complex."""
+        if size not in self._spectra:
+            self._spectra[size] = torch.fft.rfft2(self.values, s=size)
+        return self._spectra[size]
+
+
+class FeatureMapNCC:
+    """NCC of any number of templates against one batch of feature maps (B, C, H, W), channels summed.
+
+    With ``"window"`` centring the same quantity as ``ncc_map`` (Eq. 1), organised so that the map's
+    FFT and its float64 summed-area tables are computed once per image and shared by every template
+    scale: the numerator is one channel-summed product of spectra and one inverse FFT per template,
+    the window sums and energies are four look-ups in the summed-area tables. ``"image"`` centring
+    (see ``CENTRINGS``) needs only single-channel tables: with the map centred by its channel means
+    mu, sum (x - mu)(t - mu) = x~ * t - sum_c mu_c (window sum of x~_c)."""
+
+    def __init__(self, features: torch.Tensor, centring: str = "window"):
+        if centring not in CENTRINGS:
+            raise ValueError(f"centring must be one of {CENTRINGS}, got {centring!r}")
+        self.size, self.centring = tuple(features.shape[-2:]), centring
+        features = features.float()
+        self.mean = features.mean((2, 3), keepdim=True)
+        features = features - self.mean
+        self.spectrum = torch.fft.rfft2(features)
+        self.energy_integral = integral_image(features.square().sum(1))  # (B, H+1, W+1)
+        if centring == "window":
+            self.channel_integral = integral_image(features)  # (B, C, H+1, W+1)
+        else:
+            self.mean_weighted_integral = integral_image((features * self.mean).sum(1))  # (B, H+1, W+1)
+
+    def scores(self, templates: TemplateSpectra) -> torch.Tensor:
+        """(B, H-h+1, W-w+1) NCC; a batch of one template is compared with every map."""
+        if templates.centring != self.centring:
+            raise ValueError(f"templates prepared for {templates.centring!r} centring, map for {self.centring!r}")
+        (height, width), (h, w) = self.size, templates.shape
+        correlation = torch.fft.irfft2((self.spectrum * templates.spectrum(self.size).conj()).sum(1), s=self.size)
+        numerator = correlation[..., :height - h + 1, :width - w + 1]
+        window_energy = window_sum(self.energy_integral, h, w)
+        if self.centring == "window":
+            window_energy = window_energy - window_sum(self.channel_integral, h, w).square().sum(1) / (h * w)
+            template_energy = templates.square_sum
+        else:
+            numerator = numerator - window_sum(self.mean_weighted_integral, h, w)
+            mean = self.mean.double()[:, :, 0, 0]  # (B, C)
+            template_energy = (templates.square_sum - 2 * (mean * templates.channel_sums).sum(1)
+                               + h * w * mean.square().sum(1))
+        template_energy = template_energy[:, None, None]
+        floor = FLAT_WINDOW_EPS * template_energy
+        return (numerator / torch.sqrt(window_energy.clamp_min(0).maximum(floor) * template_energy)).float()
