@@ -258,10 +258,10 @@ def mount_namespace_prefix() -> list[str] | None:
 
 
 def full_disk_case(ctx, args, work: Path, clean: Path, rng: np.random.Generator) -> dict:
-    """A ``--resume`` that fills a small disk: a ``--disk-mb`` tmpfs, mounted in a private mount namespace
-    and reached through ``/proc/<pid>/root``, holds a 1-episode dataset and a filler file that leaves
-    a seeded 0.05-2 MB free; the resume must fail with a clear error and leave the dataset whole;
-    with the filler removed, a further resume completes it."""
+    """A ``--resume`` that fills a small disk: a ``--disk-mb`` tmpfs, mounted in a private mount
+    namespace and reached through ``/proc/<pid>/root``, holds a 1-episode dataset and a filler file
+    that leaves a seeded 10-200 KB free (less than an episode needs); the resume must fail with a
+    clear error and leave the dataset whole; with the filler removed, a further resume completes it."""
     prefix = mount_namespace_prefix()
     if prefix is None:
         return dict(skipped="cannot mount a tmpfs here (no unshare / mount permission)")
@@ -277,7 +277,7 @@ def full_disk_case(ctx, args, work: Path, clean: Path, rng: np.random.Generator)
         if run_collector(ctx, [*base, "--root", str(root), "--episodes", "1"], root, work / "disk.log", None)["exitcode"]:
             raise RuntimeError(f"the first episode on the small disk failed: see {work / 'disk.log'}")
         free = os.statvfs(disk).f_bavail * os.statvfs(disk).f_frsize
-        headroom = int(rng.uniform(0.05, 2.0) * 2**20)
+        headroom = int(rng.uniform(0.01, 0.2) * 2**20)
         with open(disk / "filler", "wb") as filler:
             filler.write(b"\0" * max(0, free - headroom))
         seen = run_collector(ctx, [*base, "--root", str(root), "--episodes", str(args.episodes - 1), "--resume"], root,
@@ -287,11 +287,13 @@ def full_disk_case(ctx, args, work: Path, clean: Path, rng: np.random.Generator)
         refused = next((line for line in reversed(lines) if line.startswith("collect_demos: ")), None)
         check = check_after_fault(root, clean, max(1, seen["seen"]))
         (disk / "filler").unlink()
-        completed = complete(ctx, base, root, work, args.episodes)
+        completed = complete(ctx, base, root, work, args.episodes) and same_dataset(root, clean)
+        if not completed:  # keep it for a look: the tmpfs goes away with the namespace
+            shutil.copytree(root, work / "disk_full_dataset")
         return dict(disk_mb=args.disk_mb, free_kb=headroom // 1024, exitcode=seen["exitcode"], error=error or refused,
                     committed=check["episodes"], loadable=check["loadable"], episodes_lost=check["lost"],
                     identical_after_fault=check["identical"],
-                    completed_identical=completed and same_dataset(root, clean))
+                    completed_identical=completed)
     finally:
         holder.kill()
         holder.wait()
