@@ -52,6 +52,8 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
         reward_source: ``"true"`` (task reward) or ``"matcher"`` (Eq. 4 on the matcher's error).
         matcher_device: torch device of the deep matcher (default: ``cuda`` on the GPU backend).
     """
+    if variant not in CONTROL_MODES:
+        raise ValueError(f"unknown variant {variant!r}; choose from {tuple(CONTROL_MODES)}")
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     if sim_backend not in SIM_BACKENDS:

@@ -45,6 +45,7 @@ class SweepArgs(TrainConfig):
     def __post_init__(self):
         if self.out is None:
             self.out = Path("runs") / "sweep"
+        super().__post_init__()
 
 
 def configs_of(args: SweepArgs) -> list[TrainConfig]:

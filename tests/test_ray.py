@@ -64,7 +64,8 @@ def test_collection_through_ray_is_frame_for_frame_a_local_run(tmp_path):
 
 def test_a_dead_worker_keeps_finished_episodes_and_resume_completes(tmp_path):
     clean, broken = tmp_path / "clean", tmp_path / "broken"
-    collect_demos.main(["--episodes", "4", "--root", str(clean), "--seed", "20"])
+    cheap = ["--matcher", "pixel_ncc", "--num-distractors", "0", "--seed", "20"]  # short episodes, same settings
+    collect_demos.main(["--episodes", "6", "--root", str(clean), *cheap])
 
     def kill_a_worker_after_the_first_episode():
         deadline = time.time() + 600
@@ -79,13 +80,13 @@ def test_a_dead_worker_keeps_finished_episodes_and_resume_completes(tmp_path):
 
     killer = threading.Thread(target=kill_a_worker_after_the_first_episode, daemon=True)
     killer.start()
-    summary = collect_demos.main(["--episodes", "4", "--root", str(broken), "--seed", "20", "--ray", "--num-envs", "2"])
+    # 6 seeds on 2 workers, two queued each: when the first episode is committed, worker 1 still has work
+    summary = collect_demos.main(["--episodes", "6", "--root", str(broken), *cheap, "--ray", "--num-envs", "2"])
     killer.join(timeout=60)
     assert summary["error"].startswith("WorkerDied") and collect_demos.exit_status(summary) == 1
     kept = LeRobotDataset("local/broken", root=broken)
-    assert 1 <= kept.meta.total_episodes < 4 and len(kept) == kept.meta.total_frames
-    collect_demos.main(["--episodes", str(4 - kept.meta.total_episodes), "--root", str(broken), "--seed", "20",
-                        "--resume"])
+    assert 1 <= kept.meta.total_episodes < 6 and len(kept) == kept.meta.total_frames
+    collect_demos.main(["--episodes", str(6 - kept.meta.total_episodes), "--root", str(broken), *cheap, "--resume"])
     assert_same_frames(clean, broken)
 
 

@@ -37,7 +37,7 @@ from pipeline.perception import MatcherName
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
 from pipeline.rl.sac import SACAgent, SACConfig
 from pipeline.rollout import Episode, Step, run_episodes
-from pipeline.servo_env import make_servo_env
+from pipeline.servo_env import default_matcher, make_servo_env
 from pipeline.viz import save_training_plots
 from tasks import Variant
 
@@ -111,6 +111,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.out is None:
             self.out = Path("runs") / f"{'warm' if self.bc_warmstart else 'scratch'}_seed{self.seed}"
+        if self.matcher is None:
+            self.matcher = default_matcher(self.variant)
 
 
 def run_settings(cfg: TrainConfig) -> dict:
