@@ -20,7 +20,7 @@ import _runtime_env  # noqa: F401,E402  (before torch)
 
 import torch  # noqa: E402
 
-from pipeline.rl.sac import SACConfig  # noqa: E402
+from pipeline.rl.sac import REWARDS, SACConfig  # noqa: E402
 from pipeline.rl.train import CHECKPOINT, TrainConfig, train  # noqa: E402
 
 
@@ -43,6 +43,10 @@ def parse_args(argv=None) -> TrainConfig:
                         help="TD3+BC term on demo samples during fine-tuning (0: plain SAC actor loss)")
     parser.add_argument("--actor-warmup", type=int, default=SACConfig.actor_warmup_updates,
                         help="first online updates train the critics only")
+    parser.add_argument("--reward", choices=REWARDS, default=SACConfig.reward,
+                        help="paper: Eq. 4 as the env pays it; precision: plus a term linear in the error below the threshold")
+    parser.add_argument("--precision-weight", type=float, default=SACConfig.precision_weight,
+                        help="--reward precision: reward -weight * ||e|| / threshold inside the threshold")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (1: the small MLP updates slow down badly when oversubscribed)")
     args = parser.parse_args(argv)
@@ -62,7 +66,9 @@ def parse_args(argv=None) -> TrainConfig:
                        online_episodes=args.online_episodes, seed=args.seed, matcher=args.matcher,
                        demo_fraction=args.demo_fraction, eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                        final_eval_episodes=args.final_eval_episodes, sac=SACConfig(utd_ratio=args.utd, bc_weight=args.bc_weight,
-                                                                actor_warmup_updates=args.actor_warmup))
+                                                                actor_warmup_updates=args.actor_warmup,
+                                                                reward=args.reward,
+                                                                precision_weight=args.precision_weight))
 
 
 def main(argv=None) -> dict:

@@ -86,6 +86,20 @@ def test_terminated_transitions_do_not_bootstrap():
     assert not torch.allclose(agent.td_target(alive), alive.reward)
 
 
+def test_precision_reward_pays_for_the_error_below_the_threshold_only():
+    """``"paper"`` passes the env's reward through; ``"precision"`` subtracts w ||e(s')|| / threshold
+    inside the threshold (e(s') = next_obs[:, :2]) and leaves the rest, terminal TD targets included."""
+    next_obs = torch.zeros(4, 5)
+    next_obs[:, 0] = torch.tensor([0.0, 0.03, 0.08, 0.3])  # ||e||: 0, 0.3, 0.8 thresholds, outside
+    batch = random_buffer(4).sample(4, torch.Generator())._replace(
+        reward=torch.tensor([0.0, 0.0, 0.0, -1.0]), next_obs=next_obs, terminated=torch.ones(4))
+    assert torch.equal(SACAgent(SACConfig(**SMALL)).td_target(batch), batch.reward)
+    precision = SACAgent(SACConfig(**SMALL, reward="precision", precision_weight=0.5, e_thresh=0.1))
+    assert torch.allclose(precision.td_target(batch), torch.tensor([0.0, -0.15, -0.4, -1.0]))
+    with pytest.raises(ValueError, match="reward must be one of"):
+        SACAgent(SACConfig(reward="dense"))
+
+
 def test_td_target_uses_the_smaller_twin():
     agent = SACAgent(SACConfig(**SMALL))
     batch = random_buffer(64).sample(64, torch.Generator().manual_seed(0))._replace(terminated=torch.zeros(64))

@@ -56,7 +56,16 @@ class SACConfig:
     actor_warmup_updates: int = 200  # first ``update`` calls train the critics only
     bc_steps: int = 2000  # actor pretraining steps
     critic_pretrain_steps: int = 3000
+    reward: str = "paper"
+    """Reward the critics learn: ``"paper"``: the env's reward as is (Eq. 4: -1 while ||e|| >= e_thresh,
+    else 0); ``"precision"``: plus ``-precision_weight * ||e(s')|| / e_thresh`` while ||e(s')|| < e_thresh,
+    e(s') = the matcher error in the next state's first two entries."""
+    precision_weight: float = 0.5
+    e_thresh: float = 0.1  # the task's E_THRESH (normalised error)
     seed: int = 0
+
+
+REWARDS = ("paper", "precision")
 
 
 class Sampler(Protocol):
@@ -106,6 +115,8 @@ class SACAgent:
     """SAC learner and policy. See the package docstring for the call sequence."""
 
     def __init__(self, cfg: SACConfig):
+        if cfg.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {cfg.reward!r}")
         self.cfg = cfg
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
@@ -136,12 +147,21 @@ class SACAgent:
         return action.numpy() if isinstance(state, np.ndarray) else action.to(obs.device)
 
     # ------------------------------------------------------------------ losses
+    def reward(self, batch: Batch) -> Tensor:
+        """The reward of ``cfg.reward`` (B,): the batch's (env) reward, with ``"precision"`` plus a
+        term linear in the next state's error below the threshold (Eq. 4 pays nothing there)."""
+        if self.cfg.reward == "paper":
+            return batch.reward
+        error = torch.linalg.norm(batch.next_obs[:, :2], dim=-1) / self.cfg.e_thresh
+        return batch.reward - self.cfg.precision_weight * torch.where(error < 1, error, 0.0)
+
     @torch.no_grad()
     def td_target(self, batch: Batch) -> Tensor:
-        """r + gamma * (1 - terminated) * (min_i Q'_i(s', a') - alpha * log pi(a'|s')), a' ~ pi(s')."""
+        """r + gamma * (1 - terminated) * (min_i Q'_i(s', a') - alpha * log pi(a'|s')), a' ~ pi(s'),
+        r = ``self.reward(batch)``."""
         next_action, next_log_prob = sample_tanh_gaussian(*self.actor(batch.next_obs), self.generator)
         soft_value = self.critic_target(batch.next_obs, next_action).min(0).values - self.alpha * next_log_prob
-        return batch.reward + self.cfg.gamma * (1.0 - batch.terminated) * soft_value
+        return self.reward(batch) + self.cfg.gamma * (1.0 - batch.terminated) * soft_value
 
     def critic_loss(self, batch: Batch) -> Tensor:
         """Sum over the twin critics of the mean squared TD error."""

@@ -82,7 +82,7 @@ def train(cfg: TrainConfig) -> dict:
     checkpoint = cfg.out / CHECKPOINT
     horizon = {} if cfg.max_episode_steps is None else {"max_episode_steps": cfg.max_episode_steps}
     env = make_servo_env(cfg.matcher, cfg.num_distractors, **horizon)
-    sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed,
+    sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed, "e_thresh": env.unwrapped.E_THRESH,
                            "action_dim": env.unwrapped.single_action_space.shape[0]})
     sac_cfg.obs_dim = 3 + sac_cfg.action_dim
     if checkpoint.exists():
