@@ -13,6 +13,7 @@ seeds (``TRAIN_SEED_OFFSET`` + ...).
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -75,4 +76,33 @@ def markdown_table(rows: dict[str, dict]) -> str:
         steps = "-" if s["median_steps_to_threshold"] is None else f"{s['median_steps_to_threshold']:.0f}"
         lines.append(f"| {name} | {s['episodes']} | {s['success_rate']:.3f} | {s['median_final_px_error']:.2f} | "
                      f"{steps} | {s['mean_return']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def final_error_comparison(episodes: dict[str, list[Episode]], reference: str) -> dict[str, dict]:
+    """Final pixel error of each controller beside ``reference``'s, episode by episode on the same
+    held-out seeds: median and quartiles (px), and the share of episodes that ended closer to the
+    goal than ``reference`` did (None for the reference itself)."""
+    ref = {e.seed: e.final_px_error for e in episodes[reference]}
+    out = {}
+    for name, eps in episodes.items():
+        errors = np.array([e.final_px_error for e in eps])
+        paired = [(e.final_px_error, ref[e.seed]) for e in eps if e.seed in ref]
+        q25, median, q75 = np.percentile(errors, [25, 50, 75]) if len(errors) else (float("nan"),) * 3
+        out[name] = dict(median_px=float(median), q25_px=float(q25), q75_px=float(q75),
+                         closer_than_reference=None if name == reference or not paired
+                         else float(np.mean([a < b for a, b in paired])))
+    return out
+
+
+def final_error_table(comparison: dict[str, dict], reference: str) -> str:
+    """``final_error_comparison`` as a markdown table, one column per controller."""
+    names = list(comparison)
+    lines = ["| final pixel error | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for key, label in (("median_px", "median (px)"), ("q25_px", "25th percentile (px)"),
+                       ("q75_px", "75th percentile (px)")):
+        lines.append(f"| {label} | " + " | ".join(f"{comparison[n][key]:.2f}" for n in names) + " |")
+    closer = ["-" if comparison[n]["closer_than_reference"] is None else f"{comparison[n]['closer_than_reference']:.0%}"
+              for n in names]
+    lines.append(f"| episodes ending closer than {reference} | " + " | ".join(closer) + " |")
     return "\n".join(lines) + "\n"

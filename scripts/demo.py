@@ -5,7 +5,8 @@
 3. SAC from scratch with the same online budget;
 4. evaluation on held-out seeds: BC only, BC + SAC, SAC from scratch, the privileged expert,
    IBVS (proportional law on the matcher output), random;
-5. ``<out>/README.md`` with the table, the training curves and servoing strips.
+5. ``<out>/README.md`` with the table, the final pixel errors side by side (BC only is the
+   reference), the training curves and servoing strips.
 
     python scripts/demo.py --out reports/demo            # what `make demo` runs
 """
@@ -23,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import collect_demos  # noqa: E402
 import evaluate as evaluate_script  # noqa: E402
 
-from pipeline.evaluation import markdown_table  # noqa: E402
+from pipeline.evaluation import final_error_table, markdown_table  # noqa: E402
 from pipeline.rl.train import TrainConfig, train  # noqa: E402
 
 
@@ -59,6 +60,8 @@ def main(argv=None):
         checkpoints.append(f"sac_scratch={args.out / 'scratch' / 'agent.pt'}")
     results = evaluate_script.main(["--checkpoint", *checkpoints, "--episodes", str(args.eval_episodes),
                                     "--out", str(args.out / "eval")])
+    final_error = json.loads((args.out / "eval" / "final_error.json").read_text())
+    final_error.pop("reference")
     print("== 4/4 report")
     report = args.out / "README.md"
     lines = [f"# Visual-servoing pipeline demo (seed {args.seed})", "",
@@ -66,7 +69,9 @@ def main(argv=None):
              f"median final error {collection['median_final_px_error']:.2f} px "
              f"({collection['episodes_per_min']} episodes/min). Online budget: {args.online_episodes} episodes.", "",
              f"## Held-out evaluation ({args.eval_episodes} episodes each)", "", markdown_table(results),
-             "## Training curves", ""]
+             f"Final pixel error, BC only {final_error['bc_only']['median_px']:.2f} px -> BC + SAC "
+             f"{final_error['bc_sac']['median_px']:.2f} px (medians on the same seeds):", "",
+             final_error_table(final_error, "bc_only"), "## Training curves", ""]
     for name in trained:
         for plot in ("return_vs_episodes.png", "alpha_loss_vs_episodes.png", "success_vs_episodes.png"):
             if (args.out / name / plot).exists():
@@ -76,7 +81,8 @@ def main(argv=None):
     lines += [f"![{name}](eval/strip_{name}.png)" for name in results]
     report.write_text("\n".join(lines) + "\n")
     summary = dict(report=str(report), demos=collection, trained={k: {m: v[m] for m in v if m.startswith("eval_")}
-                                                                  for k, v in trained.items()}, evaluation=results)
+                                                                  for k, v in trained.items()}, evaluation=results,
+                   final_error=final_error)
     print(json.dumps(summary))
 
 

@@ -55,3 +55,18 @@ def test_tiny_warm_start_run_writes_logs_plots_and_resumes(tmp_path, demos):
     assert [int(r["episode"]) for r in again] == [1, 2] and again[0] == episode_rows[0]
     agent = SACAgent.load(out / "agent.pt")
     assert agent.counters["updates"] >= int(again[-1]["env_steps"])
+
+
+def test_final_error_comparison_pairs_episodes_by_seed():
+    """BC beside BC + SAC: medians per controller and the share of seeds each ended closer on."""
+    from pipeline.evaluation import final_error_comparison, final_error_table
+    from pipeline.rollout import Episode
+
+    bc = [Episode(seed=s, final_px_error=e) for s, e in zip(range(4), (0.5, 0.4, 0.6, 0.3))]
+    sac = [Episode(seed=s, final_px_error=e) for s, e in zip((3, 2, 1, 0), (0.2, 0.7, 0.1, 0.1))]  # other order
+    comparison = final_error_comparison({"bc": bc, "sac": sac}, reference="bc")
+    assert comparison["bc"]["median_px"] == pytest.approx(0.45) and comparison["bc"]["closer_than_reference"] is None
+    assert comparison["sac"]["median_px"] == pytest.approx(0.15)
+    assert comparison["sac"]["closer_than_reference"] == pytest.approx(0.75)  # seeds 0, 1, 3 closer; seed 2 not
+    table = final_error_table(comparison, "bc")
+    assert "| median (px) | 0.45 | 0.15 |" in table and "| episodes ending closer than bc | - | 75% |" in table

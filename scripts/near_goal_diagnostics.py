@@ -1,0 +1,102 @@
+"""Where a trained agent's final pixel error comes from: its policy and critic near the goal.
+
+    python scripts/near_goal_diagnostics.py --demos datasets/ur5e_servo_demos \
+        --checkpoint bc=runs/warm_seed0/agent_bc.pt sac=runs/warm_seed0/agent.pt
+
+Reads the demo states (the mink expert's episodes, DART noise) and, per checkpoint, on the demo
+states inside the success threshold (||e|| < E_THRESH, "in") and outside it ("out"):
+
+- ``rest_px``: the error at which the deterministic action is zero with the camera at rest
+  (a(t-1) = 0, gamma = the median in-threshold score), found by Newton steps from e = 0; a policy
+  that commands motion at the goal stops short of it by this much (px);
+- ``action_gap_in``: mean |tanh(mu(s)) - expert label| per axis on "in" states (action units);
+- ``std_in``: the mean std of the pre-tanh Gaussian on "in" states, and ``jitter_px_in`` the
+  per-step image motion it causes (``std_in`` x ``px_per_action``, measured from the demos as the
+  least-squares slope of the error change over the executed action, px per unit action per step);
+- ``alpha``: the temperature;
+- ``q_slope_in``: least-squares slope of Q(s, pi(s)) over ||e|| (in px) on "in" states: 0 means
+  the critic does not care how close the servo is once inside the threshold;
+- ``grad_cos_in`` / ``grad_cos_out``: median cosine between dQ/da at a = pi(s) and the action
+  that reduces the error (+e, as for the IBVS law a = k e); ~0 is noise, 1 is a useful signal;
+- ``grad_over_q_in``: median |dQ/da| / mean|Q| on "in" states, the size of the Q term's
+  action-gradient in the TD3+BC actor loss (compare 2 x bc_weight x action_gap_in).
+
+Prints one JSON line per checkpoint, then all of them together.
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import _runtime_env  # noqa: F401,E402  (before torch)
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from pipeline.perception.servo_state import HALF_IMAGE_PX  # noqa: E402
+from pipeline.rl.demos import demo_buffer  # noqa: E402
+from pipeline.rl.sac import SACAgent  # noqa: E402
+
+
+def px_per_action(demos) -> float:
+    """Image motion per unit executed action per step (px), from consecutive demo states."""
+    alive = demos.terminated[:len(demos)] == 0
+    d_error = (demos.next_obs[:len(demos), :2] - demos.obs[:len(demos), :2])[alive] * HALF_IMAGE_PX
+    action = demos.action[:len(demos)][alive]
+    return float(-(d_error * action).sum() / (action * action).sum())
+
+
+def rest_error_px(agent: SACAgent, gamma: float, steps: int = 20) -> float:
+    """||e|| (px) where the deterministic action is 0 with a(t-1) = 0 (Newton's method from e = 0)."""
+    error = torch.zeros(2)
+    for _ in range(steps):
+        def action(e):
+            return torch.tanh(agent.actor(torch.cat([e, torch.tensor([gamma, 0.0, 0.0])])[None])[0])[0]
+        jacobian = torch.autograd.functional.jacobian(action, error)
+        error = (error - torch.linalg.solve(jacobian, action(error).detach())).detach()
+    return float(torch.linalg.norm(error) * HALF_IMAGE_PX)
+
+
+def diagnose(agent: SACAgent, obs: torch.Tensor, expert_action: torch.Tensor, gain_px: float) -> dict:
+    e_thresh = agent.cfg.e_thresh
+    error = torch.linalg.norm(obs[:, :2], dim=-1)
+    inside = error < e_thresh
+    with torch.no_grad():
+        mean, log_std = agent.actor(obs)
+    action = torch.tanh(mean).requires_grad_(True)
+    q = agent.critic(obs, action).min(0).values
+    (grad,) = torch.autograd.grad(q.sum(), action)
+    q = q.detach()
+    cos = torch.nn.functional.cosine_similarity(grad, obs[:, :2], dim=-1)
+    q_in, e_in_px = q[inside].numpy(), error[inside].numpy() * HALF_IMAGE_PX
+    std_in = float(log_std[inside].exp().mean())
+    return dict(
+        rest_px=round(rest_error_px(agent, float(obs[inside, 2].median())), 3),
+        action_gap_in=round(float((action.detach() - expert_action)[inside].abs().mean()), 4),
+        std_in=round(std_in, 4), jitter_px_in=round(std_in * gain_px, 3), alpha=round(agent.alpha, 4),
+        q_slope_in=round(float(np.polyfit(e_in_px, q_in, 1)[0]), 4),
+        grad_cos_in=round(float(cos[inside].median()), 3), grad_cos_out=round(float(cos[~inside].median()), 3),
+        grad_over_q_in=round(float(grad[inside].norm(dim=-1).median() / q.abs().mean()), 4),
+        states_in=int(inside.sum()), states_out=int((~inside).sum()))
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--demos", type=Path, required=True, help="LeRobot dataset from collect_demos.py")
+    parser.add_argument("--checkpoint", nargs="+", required=True, metavar="LABEL=PATH")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    executed, recorded = demo_buffer(args.demos), demo_buffer(args.demos, actions="recorded")
+    gain_px = px_per_action(executed)
+    obs, expert_action = recorded.obs[:len(recorded)], recorded.action[:len(recorded)]
+    results = {}
+    for item in args.checkpoint:
+        label, _, path = item.rpartition("=")
+        results[label or path] = diagnose(SACAgent.load(path), obs, expert_action, gain_px)
+        print(json.dumps({"checkpoint": label or path, "px_per_action": round(gain_px, 3), **results[label or path]}))
+    print(json.dumps(results))
+    return results
+
+
+if __name__ == "__main__":
+    main()
