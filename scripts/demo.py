@@ -25,6 +25,7 @@ import collect_demos  # noqa: E402
 import evaluate as evaluate_script  # noqa: E402
 
 from pipeline.evaluation import final_error_table, markdown_table  # noqa: E402
+from pipeline.rl.sac import REWARDS, SACConfig  # noqa: E402
 from pipeline.rl.train import TrainConfig, train  # noqa: E402
 
 
@@ -35,6 +36,8 @@ def main(argv=None):
     parser.add_argument("--online-episodes", type=int, default=30)
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--reward", choices=REWARDS, default=SACConfig.reward,
+                        help="the critics' reward (train_sac.py --reward): paper (Eq. 4) or precision")
     parser.add_argument("--skip-scratch", action="store_true", help="leave out SAC from scratch (saves ~7 min)")
     args = parser.parse_args(argv)
     if args.out.exists():
@@ -53,7 +56,8 @@ def main(argv=None):
         print(f"== 2/4 SAC ({'BC warm start' if warm else 'from scratch'})")
         trained[name] = train(TrainConfig(out=args.out / name, bc_warmstart=warm, demos=demos if warm else None,
                                           online_episodes=args.online_episodes, seed=args.seed, eval_every=10,
-                                          eval_episodes=10, final_eval_episodes=args.eval_episodes))
+                                          eval_episodes=10, final_eval_episodes=args.eval_episodes,
+                                          sac=SACConfig(reward=args.reward)))
     print("== 3/4 evaluation")
     checkpoints = [f"bc_only={args.out / 'warm' / 'agent_bc.pt'}", f"bc_sac={args.out / 'warm' / 'agent.pt'}"]
     if "scratch" in trained:
