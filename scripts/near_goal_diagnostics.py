@@ -1,6 +1,6 @@
 """Where a trained agent's final pixel error comes from: its policy and critic near the goal.
 
-    python scripts/near_goal_diagnostics.py --demos datasets/ur5e_servo_demos \
+    .venv/bin/python scripts/near_goal_diagnostics.py --demos datasets/ur5e_servo_demos \
         --checkpoint bc=runs/warm_seed0/agent_bc.pt sac=runs/warm_seed0/agent.pt
 
 Reads the demo states (the mink expert's episodes, DART noise) and, per checkpoint, on the demo
@@ -24,18 +24,27 @@ states inside the success threshold (||e|| < E_THRESH, "in") and outside it ("ou
 Prints one JSON line per checkpoint, then all of them together.
 """
 
-import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import _runtime_env  # noqa: F401,E402  (before torch)
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+import tyro  # noqa: E402
 
 from pipeline.perception.servo_state import HALF_IMAGE_PX  # noqa: E402
 from pipeline.rl.demos import demo_buffer  # noqa: E402
 from pipeline.rl.sac import SACAgent  # noqa: E402
+
+
+@dataclass
+class DiagnosticsArgs:
+    demos: Path
+    """LeRobot dataset from collect_demos.py (its states are the ones probed)."""
+    checkpoint: tuple[str, ...]
+    """Agents from train_sac.py as [LABEL=]PATH (agent_bc.pt, agent.pt)."""
 
 
 def px_per_action(demos) -> float:
@@ -81,10 +90,11 @@ def diagnose(agent: SACAgent, obs: torch.Tensor, expert_action: torch.Tensor, ga
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--demos", type=Path, required=True, help="LeRobot dataset from collect_demos.py")
-    parser.add_argument("--checkpoint", nargs="+", required=True, metavar="LABEL=PATH")
-    args = parser.parse_args(argv)
+    args = tyro.cli(DiagnosticsArgs, args=argv, description=__doc__)
+    missing = [item for item in args.checkpoint if not Path(item.rpartition("=")[2]).is_file()]
+    if missing:
+        raise SystemExit(f"near_goal_diagnostics: --checkpoint {' '.join(missing)}: not a file "
+                         "(train one with scripts/train_sac.py)")
     torch.set_num_threads(1)
     executed, recorded = demo_buffer(args.demos), demo_buffer(args.demos, actions="recorded")
     gain_px = px_per_action(executed)
