@@ -5,9 +5,12 @@
     python scripts/evaluate.py --controllers expert ibvs --episodes 50 --out reports/eval
 
 For each controller: success rate, median final pixel error, median steps to threshold, mean
-return. Writes results.json, results.md and a servoing strip per controller (first episode, the
-matcher's peak marked) to --out; prints one JSON line per controller, the last line being all of
-them together.
+return; then the final pixel errors side by side (median, quartiles, and the share of episodes
+that ended closer to the goal than --reference did on the same seed; default reference: the first
+checkpoint, e.g. BC beside BC + SAC). Writes results.json, final_error.json, results.md (both
+tables) and a servoing strip per controller (first episode, the matcher's peak marked) to --out;
+prints one JSON line per controller, one with the final-error comparison, the last line being all
+summaries together.
 """
 
 import json
@@ -23,7 +26,8 @@ import torch  # noqa: E402
 import tyro  # noqa: E402
 
 from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, controller_factory, evaluate,  # noqa: E402
-                                 evaluate_on_ray, make_controller, markdown_table)
+                                 evaluate_on_ray, final_error_comparison, final_error_table, make_controller,
+                                 markdown_table)
 from pipeline.perception import MatcherName  # noqa: E402
 from pipeline.distributed import with_ray_default  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
@@ -54,6 +58,9 @@ class EvalArgs:
     ``--ray HOST:PORT`` joins a cluster."""
     ibvs_gain: float = 10.0
     """Proportional gain of the IBVS law (action per normalised error)."""
+    reference: str | None = None
+    """Label the final pixel errors are compared with (default: the first checkpoint's, else the
+    first controller)."""
     out: Path = Path("reports/eval")
     """Output directory: results.json, results.md, strip_<controller>.png, config.json."""
     threads: int = 2
@@ -77,6 +84,11 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
         sys.exit("evaluate: controller 'checkpoint' needs --checkpoint PATH")
     if args.episodes < 1 or args.num_envs < 1:
         sys.exit("evaluate: --episodes and --num-envs must be >= 1")
+    labels = (list(checkpoints) if "checkpoint" in controllers else []) + [c for c in controllers if c != "checkpoint"]
+    if args.reference is None:
+        args.reference = labels[0]
+    elif args.reference not in labels:
+        sys.exit(f"evaluate: --reference {args.reference!r} is none of the evaluated labels {labels}")
     return args, checkpoints, controllers
 
 
@@ -93,7 +105,7 @@ def main(argv=None) -> dict:
         env = None
     else:
         env = make_env(num_envs=args.num_envs)
-    results = {}
+    results, episodes_by_name = {}, {}
     try:
         runs = [(label, "checkpoint", path) for label, path in checkpoints.items() if "checkpoint" in controllers]
         runs += [(name, name, None) for name in controllers if name != "checkpoint"]
@@ -107,6 +119,7 @@ def main(argv=None) -> dict:
                 summary, episodes = evaluate(env, policy, args.episodes, args.seed_offset, desc=name,
                                              record_first=True)
             results[name] = summary
+            episodes_by_name[name] = episodes
             first = episodes[0]
             idx = pick_frames(len(first.images))
             save_servo_strip(args.out / f"strip_{name}.png", [first.images[i] for i in idx], idx, first.template,
@@ -117,8 +130,11 @@ def main(argv=None) -> dict:
     finally:
         if env is not None:
             env.close()
+    comparison = final_error_comparison(episodes_by_name, args.reference)
     (args.out / "results.json").write_text(json.dumps(results, indent=2))
-    (args.out / "results.md").write_text(markdown_table(results))
+    (args.out / "final_error.json").write_text(json.dumps(dict(reference=args.reference, **comparison), indent=2))
+    (args.out / "results.md").write_text(markdown_table(results) + "\n" + final_error_table(comparison, args.reference))
+    print(json.dumps({"final_px_error": comparison, "reference": args.reference}))
     print(json.dumps(results))
     return results
 

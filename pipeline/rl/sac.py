@@ -27,7 +27,7 @@ import copy
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Literal, Protocol, get_args
 
 import numpy as np
 import torch
@@ -37,6 +37,8 @@ from torch import Tensor, nn
 from pipeline.rl.buffer import Batch
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+Reward = Literal["paper", "precision"]
+REWARDS = get_args(Reward)
 
 
 @dataclass
@@ -72,6 +74,14 @@ class SACConfig:
     """Actor pretraining (BC) steps of the warm start."""
     critic_pretrain_steps: int = 3000
     """Critic pretraining steps of the warm start (on demo transitions)."""
+    reward: Reward = "paper"
+    """Reward the critics learn. ``paper``: the env's reward as is (Eq. 4: -1 while ||e|| >= e_thresh,
+    else 0); ``precision``: plus ``-precision_weight * ||e(s')|| / e_thresh`` while ||e(s')|| < e_thresh,
+    with e(s') the matcher error in the next state (Eq. 4 pays nothing for the last pixels)."""
+    precision_weight: float = 0.5
+    """Weight of the ``precision`` term (reward units at the threshold)."""
+    e_thresh: float = 0.1
+    """Success threshold on ||e|| (normalised); the training loop sets it from the task's E_THRESH."""
     seed: int = 0
     """Network initialisation and sampling seed; the training loop sets it from --seed."""
 
@@ -123,6 +133,8 @@ class SACAgent:
     """SAC learner and policy. See the package docstring for the call sequence."""
 
     def __init__(self, cfg: SACConfig):
+        if cfg.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {cfg.reward!r}")
         self.cfg = cfg
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
@@ -153,12 +165,21 @@ class SACAgent:
         return action.numpy() if isinstance(state, np.ndarray) else action.to(obs.device)
 
     # ------------------------------------------------------------------ losses
+    def reward(self, batch: Batch) -> Tensor:
+        """The reward of ``cfg.reward`` (B,): the batch's (env) reward, with ``"precision"`` plus a
+        term linear in the next state's error below the threshold (Eq. 4 pays nothing there)."""
+        if self.cfg.reward == "paper":
+            return batch.reward
+        error = torch.linalg.norm(batch.next_obs[:, :2], dim=-1) / self.cfg.e_thresh
+        return batch.reward - self.cfg.precision_weight * torch.where(error < 1, error, 0.0)
+
     @torch.no_grad()
     def td_target(self, batch: Batch) -> Tensor:
-        """r + gamma * (1 - terminated) * (min_i Q'_i(s', a') - alpha * log pi(a'|s')), a' ~ pi(s')."""
+        """r + gamma * (1 - terminated) * (min_i Q'_i(s', a') - alpha * log pi(a'|s')), a' ~ pi(s'),
+        r = ``self.reward(batch)``."""
         next_action, next_log_prob = sample_tanh_gaussian(*self.actor(batch.next_obs), self.generator)
         soft_value = self.critic_target(batch.next_obs, next_action).min(0).values - self.alpha * next_log_prob
-        return batch.reward + self.cfg.gamma * (1.0 - batch.terminated) * soft_value
+        return self.reward(batch) + self.cfg.gamma * (1.0 - batch.terminated) * soft_value
 
     def critic_loss(self, batch: Batch) -> Tensor:
         """Sum over the twin critics of the mean squared TD error."""

@@ -140,7 +140,9 @@ def _resume_changes(cfg: TrainConfig, state: dict) -> dict:
     if recorded is None:
         print(f"resume: {cfg.out / CHECKPOINT} predates recorded settings; they cannot be checked")
         return {}
-    changes = {k: [recorded.get(k), v] for k, v in run_settings(cfg).items() if recorded.get(k) != v}
+    defaults = run_settings(TrainConfig())  # a setting newer than the checkpoint ran at its default
+    changes = {k: [recorded.get(k, defaults.get(k)), v] for k, v in run_settings(cfg).items()
+               if recorded.get(k, defaults.get(k)) != v}
     refused = {k: change for k, change in changes.items() if k not in RESUMABLE}
     if refused:
         raise ResumeMismatchError(
@@ -180,6 +182,7 @@ def train(cfg: TrainConfig) -> dict:
     env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
     eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
     sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed, "obs_dim": env.single_state_space.shape[0],
+                           "e_thresh": env.unwrapped.E_THRESH,
                            "action_dim": env.unwrapped.single_action_space.shape[0],
                            **({"bc_weight": cfg.warmstart.td3_bc_weight} if cfg.bc_warmstart else {})})
     if state is not None:
