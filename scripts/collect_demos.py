@@ -14,6 +14,7 @@ status is 0 only if all requested episodes were written (130 after Ctrl-C, 1 aft
 """
 
 import json
+import shutil
 import signal
 import sys
 import time
@@ -109,7 +110,7 @@ def main(argv=None) -> dict:
         except KeyboardInterrupt:  # the second Ctrl-C: abandon the episode in progress
             interrupted = True
         except (OSError, WorkerDied) as exc:  # a full disk, a dead Ray worker: committed episodes are intact
-            error = f"{type(exc).__name__}: {exc}"
+            error = f"{type(exc).__name__}: {exc}{_full_disk_hint(args.root)}"
             print(f"\ncollect_demos: {error}\nThe dataset keeps its {writer.num_episodes} committed episodes; "
                   "fix the cause and continue with --resume.", file=sys.stderr)
         finally:
@@ -134,6 +135,16 @@ def main(argv=None) -> dict:
     )
     print(json.dumps(summary))
     return summary
+
+
+def _full_disk_hint(root: Path, low_bytes: int = 64 << 20) -> str:
+    """A note when the disk under ``root`` is (nearly) full: lerobot's image-writer threads lose the
+    ENOSPC error, so a full disk first shows up as an unreadable frame image."""
+    try:
+        free = shutil.disk_usage(root.parent if not root.exists() else root).free
+    except OSError:
+        return ""
+    return f" (No space left on device: {free // 1024} KB free under {root.parent})" if free < low_bytes else ""
 
 
 def exit_status(summary: dict) -> int:
