@@ -24,7 +24,6 @@ kill does not pay for the imports again.
 Last printed line: ``{"kills": N, "loadable": N, "episodes_lost": 0, ...}``.
 """
 
-import argparse
 import json
 import multiprocessing as mp
 import os
@@ -34,29 +33,42 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import _runtime_env  # noqa: F401,E402  (before torch)
 
 import numpy as np  # noqa: E402
+import tyro  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 POLL_S = 0.02
 
 
-def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--kills", type=int, default=30, help="SIGKILLs in all (half of fresh runs, half of resumes)")
-    parser.add_argument("--episodes", type=int, default=4, help="episodes each dataset is completed to")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the kill delays (and of the first episode)")
-    parser.add_argument("--disk-mb", type=float, default=16.0, help="size of the full-disk tmpfs (0: skip that case)")
-    parser.add_argument("--jobs", type=int, default=1, help="chains run at the same time")
-    parser.add_argument("--minutes", type=float, default=None,
-                        help="start no new chain after this many minutes (the summary then has fewer kills)")
-    parser.add_argument("--work", type=Path, default=None, help="scratch directory (default: a temporary one)")
-    parser.add_argument("--collect-args", default="--matcher pixel_ncc --num-distractors 0",
-                        help="extra collect_demos.py flags (cheap settings keep each run short)")
-    return parser.parse_args(argv)
+@dataclass
+class FaultArgs:
+    kills: int = 30
+    """SIGKILLs in all (half of fresh runs, half of resumes)."""
+    episodes: int = 4
+    """Episodes each dataset is completed to."""
+    seed: int = 0
+    """Seed of the kill delays (and of the first episode)."""
+    disk_mb: float = 16.0
+    """Size of the full-disk tmpfs (MB; 0: skip that case)."""
+    jobs: int = 1
+    """Chains run at the same time."""
+    minutes: float | None = None
+    """Time budget: start no new chain after this many minutes (None: no budget)."""
+    work: Path | None = None
+    """Scratch directory (default: a temporary one)."""
+    collect_args: str = "--matcher pixel_ncc --num-distractors 0"
+    """Extra collect_demos.py flags (cheap settings keep each run short)."""
+    verbose: bool = False
+    """Let third-party warnings and logs through."""
+
+
+def parse_args(argv=None) -> FaultArgs:
+    return tyro.cli(FaultArgs, args=argv, description=__doc__)
 
 
 # ---------------------------------------------------------------------------------- collectors

@@ -6,26 +6,33 @@ Compare two source trees by running it with each on ``PYTHONPATH`` at the same t
 cost is a ratio, not an absolute). Last printed line: one JSON object (seconds per ``end_episode``).
 """
 
-import argparse
 import inspect
 import json
 import os
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import _runtime_env  # noqa: F401,E402  (before torch)
 
 import numpy as np  # noqa: E402
 
+import tyro  # noqa: E402
+
 from pipeline.data import DemoWriter  # noqa: E402
 
 
+@dataclass
+class WriterArgs:
+    root: Path
+    """Dataset directory (replaced)."""
+    episodes: int = 8
+    """Episodes written and timed."""
+
+
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--root", type=Path, required=True, help="dataset directory (replaced)")
-    parser.add_argument("--episodes", type=int, default=8)
-    args = parser.parse_args(argv)
+    args = tyro.cli(WriterArgs, args=argv, description=__doc__)
     if args.root.exists():
         shutil.rmtree(args.root)
     takes_seed = "seed" in inspect.signature(DemoWriter.end_episode).parameters  # trees before the run log

@@ -19,49 +19,58 @@ import os
 # jobs, spinning threads steal the cores they wait for (2-thread matches measured 6x slower).
 import _runtime_env  # noqa: F401,E402  (before torch)
 
-import argparse  # noqa: E402  (after the OpenMP setting, which must precede torch's import)
 import json  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from dataclasses import asdict, dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import torch  # noqa: E402
+import tyro  # noqa: E402
 
-from pipeline.perception import MATCHER_NAMES, TemplateMatcher, make_matcher  # noqa: E402
+from pipeline.perception import MATCHER_NAMES, MatcherName, TemplateMatcher, make_matcher  # noqa: E402
 from pipeline.perception.benchmark import (Frames, batched_ms_per_image, example_grid, markdown_table,  # noqa: E402
                                            render_frames, run_method, summarise, write_json, zoom_frames)
 from pipeline.perception.real_pairs import load_pairs, run_on_pairs, success_plot  # noqa: E402
 from pipeline.perception.weights import MissingWeightsError  # noqa: E402
-from tasks.visual_servo import VARIANTS  # noqa: E402
+from tasks import Variant  # noqa: E402
 
 
-def parse_args() -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenes", type=int, default=500, help="number of valid frames")
-    parser.add_argument("--distractors", type=int, default=4)
-    parser.add_argument("--same-colour-prob", type=float, default=0.0,
-                        help="probability that a distractor copies the target's colour (look-alike stress test)")
-    parser.add_argument("--first-seed", type=int, default=0)
-    parser.add_argument("--variant", default="default", choices=VARIANTS,
-                        help="task variant passed to gym.make (design.md 'Task variants')")
-    parser.add_argument("--zoom", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
-                        help="zoom each servo image about its centre by a factor drawn uniformly from [LOW, HIGH] "
-                             "(a synthetic camera-height change; the template keeps its scale)")
-    parser.add_argument("--pairs", type=Path, default=None,
-                        help="folder of real image pairs (KTM layout): run the real-pair benchmark instead of scenes")
-    parser.add_argument("--methods", nargs="+", default=list(MATCHER_NAMES), choices=MATCHER_NAMES,
-                        help="CNN methods whose weights are missing are skipped with a note")
-    parser.add_argument("--threads", type=int, default=2, help="torch and OpenCV threads")
-    parser.add_argument("--device", default="cpu", help="device of the CNN matchers")
-    parser.add_argument("--hncc-scales", type=float, nargs="+", default=None,
-                        help="template scales of the hncc_* matchers (default: theirs; 1.0 = no scale search)")
-    parser.add_argument("--frames", type=Path, default=None,
-                        help="npz cache of rendered frames: loaded if it exists (and has --scenes frames), else written")
-    parser.add_argument("--examples", type=int, default=8, help="rows of the example grid")
-    parser.add_argument("--out", type=Path, default=Path("outputs/matching"))
-    return parser.parse_args()
+@dataclass
+class MatchingArgs:
+    scenes: int = 500
+    """Number of valid frames rendered from the task."""
+    distractors: int = 4
+    """Distractor objects per scene."""
+    same_colour_prob: float = 0.0
+    """Probability that a distractor copies the target's colour (look-alike stress test)."""
+    first_seed: int = 0
+    """Seed of the first scene."""
+    variant: Variant = "default"
+    """Task variant passed to gym.make (design.md 'Task variants')."""
+    zoom: tuple[float, float] | None = None
+    """LOW HIGH: zoom each servo image about its centre by a factor drawn uniformly from [LOW, HIGH]
+    (a synthetic camera-height change; the template keeps its scale)."""
+    pairs: Path | None = None
+    """Folder of real image pairs (KTM layout): run the real-pair benchmark instead of scenes."""
+    methods: tuple[MatcherName, ...] = MATCHER_NAMES
+    """Methods to compare; CNN methods whose weights are missing are skipped with a note."""
+    threads: int = 2
+    """Torch and OpenCV threads."""
+    device: str = "cpu"
+    """Torch device of the CNN matchers."""
+    hncc_scales: tuple[float, ...] | None = None
+    """Template scales of the hncc_* matchers (default: theirs; 1.0 = no scale search)."""
+    frames: Path | None = None
+    """npz cache of rendered frames: loaded if it exists (and has --scenes frames), else written."""
+    examples: int = 8
+    """Rows of the example grid."""
+    out: Path = Path("outputs/matching")
+    """Output directory."""
+    verbose: bool = False
+    """Let third-party warnings and logs through."""
 
 
 def load_or_render(args) -> tuple[Frames, int | None]:
@@ -111,11 +120,11 @@ def main_pairs(args, config: dict) -> None:
 
 
 def main() -> None:
-    args = parse_args()
+    args = tyro.cli(MatchingArgs, description=__doc__)
     args.out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)
-    config = dict(vars(args), out=str(args.out), frames=str(args.frames), pairs=str(args.pairs),
+    config = dict(asdict(args), out=str(args.out), frames=str(args.frames), pairs=str(args.pairs),
                   python=platform.python_version(), torch=torch.__version__, opencv=cv2.__version__,
                   omp_wait_policy=os.environ["OMP_WAIT_POLICY"], cpu_count=os.cpu_count(),
                   started=time.strftime("%Y-%m-%d %H:%M:%S"))

@@ -8,8 +8,8 @@ projected centre marked. Titles give the start height, the occluder cover and th
 The config is written next to the PNG (``.json``).
 """
 
-import argparse
 import json
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import _runtime_env  # noqa: F401  (before torch)
@@ -20,20 +20,30 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import tasks  # noqa: E402
 from tasks.realistic_scene import REALISTIC_KINDS  # noqa: E402
-from tasks.visual_servo import OBJECT_KINDS, VARIANTS  # noqa: E402
+from tasks.visual_servo import OBJECT_KINDS  # noqa: E402
+
+
+@dataclass
+class SampleArgs:
+    variant: tasks.Variant = "realistic"
+    """Task variant to render."""
+    episodes: int = 6
+    """Rows (seeded episodes); row i uses seed + i."""
+    seed: int = 0
+    """Seed of the first row."""
+    out: Path = Path("reports/realistic_samples.png")
+    """PNG to write (the config goes next to it as .json)."""
+    verbose: bool = False
+    """Let third-party warnings and logs through."""
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--variant", choices=VARIANTS, default="realistic")
-    parser.add_argument("--episodes", type=int, default=6)
-    parser.add_argument("--seed", type=int, default=0, help="row i uses seed + i")
-    parser.add_argument("--out", type=Path, default=Path("reports/realistic_samples.png"))
-    args = parser.parse_args()
+    args = tyro.cli(SampleArgs, description=__doc__)
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -65,7 +75,7 @@ def main():
     env.close()
     fig.tight_layout()
     fig.savefig(args.out, dpi=90)
-    args.out.with_suffix(".json").write_text(json.dumps(vars(args), default=str, indent=1))
+    args.out.with_suffix(".json").write_text(json.dumps(asdict(args), default=str, indent=1))
     print(f"wrote {args.out}")
 
 
