@@ -81,6 +81,17 @@ def choose_layer(geometries: list[LayerGeometry], template_side: int) -> LayerGe
     return fitting[-1]
 
 
+def imagenet_features(backbone: str, download: bool = False):
+    """(``features`` of torchvision's ImageNet ``backbone``, its weights enum); without ``download``
+    the weights must already be in torchvision's cache (``MissingWeightsError`` names the file)."""
+    if backbone not in BACKBONES:
+        raise ValueError(f"unknown backbone {backbone!r}; choose from {sorted(BACKBONES)}")
+    weights = BACKBONES[backbone].weights
+    if not download:
+        require_checkpoint(weights)
+    return torchvision.models.get_model(backbone, weights=weights).features, weights
+
+
 class FeatureExtractor(nn.Module):
     """uint8 (B, H, W, 3) images -> float (B, C, ceil(H/stride), ceil(W/stride)) features.
 
@@ -107,12 +118,7 @@ class FeatureExtractor(nn.Module):
         """ImageNet ``backbone`` (a key of BACKBONES) cut after ``depth`` blocks of ``features``;
         depth None takes ``BACKBONES[backbone].depth``, and if that is None, ``choose_layer`` for the
         template side (px). Weights come from torchvision's cache; ``download=True`` lets torchvision fetch them."""
-        if backbone not in BACKBONES:
-            raise ValueError(f"unknown backbone {backbone!r}; choose from {sorted(BACKBONES)}")
-        weights = BACKBONES[backbone].weights
-        if not download:
-            require_checkpoint(weights)
-        features = torchvision.models.get_model(backbone, weights=weights).features
+        features, weights = imagenet_features(backbone, download)
         geometries = layer_geometries(features)
         depth = depth or BACKBONES[backbone].depth
         if depth is None:
@@ -207,12 +213,7 @@ class MultiTapExtractor(FeatureExtractor):
     @classmethod
     def from_torchvision(cls, backbone: str, taps: tuple[str, ...], download: bool = False) -> "MultiTapExtractor":
         """ImageNet ``backbone`` (a key of BACKBONES) read at ``taps``; weights as in ``FeatureExtractor``."""
-        if backbone not in BACKBONES:
-            raise ValueError(f"unknown backbone {backbone!r}; choose from {sorted(BACKBONES)}")
-        weights = BACKBONES[backbone].weights
-        if not download:
-            require_checkpoint(weights)
-        features = torchvision.models.get_model(backbone, weights=weights).features
+        features, weights = imagenet_features(backbone, download)
         transform = weights.transforms()
         return cls(features, taps, transform.mean, transform.std, name=f"{backbone}{{{','.join(taps)}}}")
 
