@@ -14,7 +14,7 @@ functions. The design (docs/design.md, "Ray"):
   the caller's ``--resume`` fills in the rest.
 - **Training runs** (``ray_sweep``): one Ray task per run (``num_cpus=1``), which trains in a
   scratch directory on its node and returns the result and the run's files as bytes; the driver
-  writes them under ``<out>/<run name>/``.
+  writes them under ``<out>/<run name>/``; the demo dataset travels to the tasks as an object.
 """
 
 import tempfile
@@ -126,11 +126,12 @@ def ray_episodes(seeds: list[int], make_env, make_policy, on_step_factory=None, 
             ray.kill(worker)
 
 
-def pack_dataset_tables(root: Path) -> dict[str, bytes]:
-    """The files of a LeRobot dataset that training reads (``meta/`` and the ``data/`` parquet;
-    not the videos), as ``{relative path: bytes}``."""
+def pack_dataset(root: Path) -> dict[str, bytes]:
+    """A LeRobot dataset's ``meta/``, ``data/`` and ``videos/`` as ``{relative path: bytes}``
+    (training reads only the tables, but lerobot checks that every episode's video is present and
+    otherwise tries the hub)."""
     return {str(p.relative_to(root)): p.read_bytes()
-            for folder in ("meta", "data") for p in sorted((root / folder).rglob("*")) if p.is_file()}
+            for folder in ("meta", "data", "videos") for p in sorted((root / folder).rglob("*")) if p.is_file()}
 
 
 def _unpack(files: dict[str, bytes], root: Path) -> None:
@@ -141,7 +142,7 @@ def _unpack(files: dict[str, bytes], root: Path) -> None:
 
 
 def _train_remote(config, demo_files: dict[str, bytes] | None) -> tuple[dict, dict[str, bytes]]:
-    """Train one run in a scratch directory on the worker's node (the demo tables unpacked there
+    """Train one run in a scratch directory on the worker's node (the demo dataset unpacked there
     too); return its result and its files."""
     import dataclasses
 
@@ -164,11 +165,11 @@ def _train_remote(config, demo_files: dict[str, bytes] | None) -> tuple[dict, di
 def ray_sweep(configs: list) -> Iterator[tuple[object, dict]]:
     """Train every ``TrainConfig`` as one Ray task; yield (config, result) as runs finish, after
     writing each run's files under its ``config.out`` on the driver. Demo datasets travel as
-    objects (``pack_dataset_tables``), so workers need no shared filesystem. Call ``connect`` first."""
+    objects (``pack_dataset``), so workers need no shared filesystem. Call ``connect`` first."""
     import ray
 
     task = ray.remote(num_cpus=1)(_train_remote)
-    tables = {config.demos: ray.put(pack_dataset_tables(config.demos))
+    tables = {config.demos: ray.put(pack_dataset(config.demos))
               for config in configs if config.bc_warmstart and config.demos is not None}
     pending = {task.remote(config, tables.get(config.demos) if config.bc_warmstart else None): config
                for config in configs}

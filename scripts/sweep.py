@@ -6,7 +6,7 @@
 Run ``<out>/<variant>_seed<S>/`` is a normal train_sac.py run directory. Without ``--ray`` the runs
 go one after another here; with ``--ray`` each is a Ray task (one CPU) on any node, trained in a
 scratch directory there, its files sent back and written here (no shared filesystem; the demo
-tables travel with the task). Writes ``<out>/results.json`` and ``<out>/results.md`` (per run, and
+dataset travels with the task). Writes ``<out>/results.json`` and ``<out>/results.md`` (per run, and
 mean +- std over seeds per variant); last printed line: JSON of all runs.
 """
 

@@ -100,3 +100,22 @@ def test_evaluation_through_ray_matches_local():
                                        seed_offset=1_000_000, record_first=True)
     assert remote == local
     assert len(episodes[0].images) == episodes[0].length + 1 and not episodes[1].images
+
+
+def test_sweep_trains_each_seed_as_a_ray_task_and_gathers_a_table(tmp_path):
+    import sweep
+
+    demos = tmp_path / "demos"
+    collect_demos.main(["--episodes", "2", "--root", str(demos), "--matcher", "pixel_ncc", "--num-distractors", "0",
+                        "--noise", "0.3"])
+    results = sweep.main(["--seeds", "0", "1", "--online-episodes", "1", "--eval-every", "1", "--eval-episodes", "1",
+                          "--final-eval-episodes", "1", "--max-episode-steps", "10", "--bc-warmstart", "--demos",
+                          str(demos), "--sac.bc-steps", "50", "--sac.critic-pretrain-steps", "20",
+                          "--sac.batch-size", "32", "--ray", "--out", str(tmp_path / "sweep")])
+    assert sorted(results) == ["default_seed0", "default_seed1"]
+    for name in results:  # every run's files came back to the driver
+        run = tmp_path / "sweep" / name
+        assert json.loads((run / "final_eval.json").read_text())["online_episodes"] == 1
+        assert (run / "agent_bc.pt").stat().st_size > 0 and (run / "train_episodes.csv").exists()
+    table = (tmp_path / "sweep" / "results.md").read_text()
+    assert "| default_seed1 |" in table and "| default | 2 |" in table
