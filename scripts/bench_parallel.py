@@ -25,6 +25,7 @@ import collect_demos  # noqa: E402
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
+from pipeline.data.validate import parquet_bytes  # noqa: E402
 from pipeline.rl.train import TrainConfig, train  # noqa: E402
 
 
@@ -40,10 +41,6 @@ class BenchArgs:
     """Keep datasets and runs here (default: a temporary directory, deleted)."""
     verbose: bool = False
     """Let third-party warnings and logs through."""
-
-
-def parquet_bytes(root: Path) -> bytes:
-    return b"".join(p.read_bytes() for p in sorted((root / "data").rglob("*.parquet")))
 
 
 def main(argv=None) -> dict:

@@ -27,6 +27,7 @@ import tyro  # noqa: E402
 
 from pipeline.data import DemoWriter  # noqa: E402
 from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
+from pipeline.data.validate import parquet_bytes  # noqa: E402
 
 
 @dataclass
@@ -39,10 +40,6 @@ class BenchArgs:
     """Seed of the first episode."""
     verbose: bool = False
     """Let third-party warnings and logs through."""
-
-
-def parquet_bytes(root: Path) -> bytes:
-    return b"".join(p.read_bytes() for p in sorted((root / "data").rglob("*.parquet")))
 
 
 def main(argv=None) -> dict:

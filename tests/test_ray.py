@@ -19,6 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
 import collect_demos  # noqa: E402
 
+from pipeline.data.validate import parquet_bytes  # noqa: E402
 from pipeline.distributed import connect, with_ray_default  # noqa: E402
 from pipeline.evaluation import controller_factory, evaluate, evaluate_on_ray  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
@@ -58,8 +59,7 @@ def test_collection_through_ray_is_frame_for_frame_a_local_run(tmp_path):
                                   "--ray", "--num-envs", "2"])
     assert summary["episodes"] == 3
     assert_same_frames(local, remote)
-    parquet = lambda root: b"".join(p.read_bytes() for p in sorted((root / "data").rglob("*.parquet")))
-    assert parquet(local) == parquet(remote)
+    assert parquet_bytes(local) == parquet_bytes(remote)
 
 
 def test_a_dead_worker_keeps_finished_episodes_and_resume_completes(tmp_path):

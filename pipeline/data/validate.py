@@ -282,3 +282,9 @@ def _trim_run_log(root: Path, k: int, dropped: list[int], problems: list[str]) -
                      problems=problems))
     path.unlink(missing_ok=True)
     path.write_text(json.dumps(runs, indent=2))
+
+
+def parquet_bytes(root) -> bytes:
+    """The bytes of a dataset's ``data/`` parquet files, in path order: equal for two datasets
+    holding the same frames written the same way (used to compare local, parallel and Ray runs)."""
+    return b"".join(p.read_bytes() for p in sorted((Path(root) / "data").rglob("*.parquet")))
