@@ -1,7 +1,8 @@
 """Evaluating controllers on held-out seeds, all on the same matcher-state env.
 
 Controllers (``make_controller``):
-- ``checkpoint``: a trained SAC agent, deterministic (mean) action on s(t);
+- ``checkpoint``: a trained SAC agent, deterministic (mean) action on s(t); with ``trim`` its rest
+  point moved to the goal (``pipeline.rl.rest_point.TrimmedPolicy``);
 - ``expert``: the privileged mink expert (reads the true goal pose);
 - ``ibvs``: the classic proportional IBVS law on the matcher's error, a = clip(k e, -1, 1);
 - ``random``: uniform random actions.
@@ -32,12 +33,14 @@ def agent_policy(agent) -> Policy:
 
 
 def make_controller(name: str, env, checkpoint: Path | None = None, ibvs_gain: float = 10.0,
-                    seed: int = 0) -> Policy:
+                    seed: int = 0, trim: bool = False) -> Policy:
     if name == "checkpoint":
         if checkpoint is None or not Path(checkpoint).is_file():
             raise FileNotFoundError(f"--checkpoint {checkpoint} is not a file; train one with scripts/train_sac.py")
+        from pipeline.rl.rest_point import TrimmedPolicy
         from pipeline.rl.sac import SACAgent
-        return agent_policy(SACAgent.load(checkpoint))
+        agent = SACAgent.load(checkpoint)
+        return TrimmedPolicy(agent) if trim else agent_policy(agent)
     if name == "expert":
         from pipeline.expert import MinkExpert
         expert = MinkExpert.from_env(env)
@@ -63,13 +66,13 @@ def evaluate(env, policy: Policy, num_episodes: int, seed_offset: int = EVAL_SEE
     return summarize(episodes), episodes
 
 
-def controller_factory(name: str, checkpoint: Path | None = None, ibvs_gain: float = 10.0):
+def controller_factory(name: str, checkpoint: Path | None = None, ibvs_gain: float = 10.0, trim: bool = False):
     """``env -> Policy`` for ``make_controller``, picklable, for Ray workers that build their own env."""
-    return partial(_controller_on, name, checkpoint, ibvs_gain)
+    return partial(_controller_on, name, checkpoint, ibvs_gain, trim)
 
 
-def _controller_on(name: str, checkpoint: Path | None, ibvs_gain: float, env) -> Policy:
-    return make_controller(name, env, checkpoint=checkpoint, ibvs_gain=ibvs_gain)
+def _controller_on(name: str, checkpoint: Path | None, ibvs_gain: float, trim: bool, env) -> Policy:
+    return make_controller(name, env, checkpoint=checkpoint, ibvs_gain=ibvs_gain, trim=trim)
 
 
 def evaluate_on_ray(make_env, make_policy, num_episodes: int, num_workers: int,

@@ -3,6 +3,7 @@
     python scripts/evaluate.py --checkpoint runs/warm_seed0/agent.pt                 # + expert, ibvs, random
     python scripts/evaluate.py --checkpoint bc=runs/warm_seed0/agent_bc.pt warm=runs/warm_seed0/agent.pt
     python scripts/evaluate.py --controllers expert ibvs --episodes 50 --out reports/eval
+    python scripts/evaluate.py --checkpoint bc=RUN/agent_bc.pt sac=RUN/agent.pt --controllers checkpoint --trim
 
 For each controller: success rate, median final pixel error, median steps to threshold, mean
 return; then the final pixel errors side by side (median, quartiles, and the share of episodes
@@ -56,6 +57,9 @@ class EvalArgs:
     ray: str | None = None
     """Run the episodes on Ray: ``--ray`` alone starts a local instance, ``--ray auto`` or
     ``--ray HOST:PORT`` joins a cluster."""
+    trim: bool = False
+    """Also evaluate every checkpoint trimmed (label ``LABEL+trim``): its actor fed e + e0, with e0
+    its rest point, so that it stops at the goal (pipeline/rl/rest_point.py)."""
     ibvs_gain: float = 10.0
     """Proportional gain of the IBVS law (action per normalised error)."""
     reference: str | None = None
@@ -84,7 +88,9 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
         sys.exit("evaluate: controller 'checkpoint' needs --checkpoint PATH")
     if args.episodes < 1 or args.num_envs < 1:
         sys.exit("evaluate: --episodes and --num-envs must be >= 1")
-    labels = (list(checkpoints) if "checkpoint" in controllers else []) + [c for c in controllers if c != "checkpoint"]
+    labels = (list(checkpoints) if "checkpoint" in controllers else [])
+    labels += [f"{label}+trim" for label in labels] if args.trim else []
+    labels += [c for c in controllers if c != "checkpoint"]
     if args.reference is None:
         args.reference = labels[0]
     elif args.reference not in labels:
@@ -107,15 +113,17 @@ def main(argv=None) -> dict:
         env = make_env(num_envs=args.num_envs)
     results, episodes_by_name = {}, {}
     try:
-        runs = [(label, "checkpoint", path) for label, path in checkpoints.items() if "checkpoint" in controllers]
-        runs += [(name, name, None) for name in controllers if name != "checkpoint"]
-        for name, controller, checkpoint in runs:
+        runs = [(label, "checkpoint", path, False) for label, path in checkpoints.items() if "checkpoint" in controllers]
+        runs += [(f"{label}+trim", "checkpoint", path, True) for label, _, path, _ in runs] if args.trim else []
+        runs += [(name, name, None, False) for name in controllers if name != "checkpoint"]
+        for name, controller, checkpoint, trim in runs:
             if env is None:
-                summary, episodes = evaluate_on_ray(make_env, controller_factory(controller, checkpoint, args.ibvs_gain),
+                summary, episodes = evaluate_on_ray(make_env, controller_factory(controller, checkpoint, args.ibvs_gain,
+                                                                                 trim),
                                                     args.episodes, args.num_envs, args.seed_offset, desc=name,
                                                     record_first=True)
             else:
-                policy = make_controller(controller, env, checkpoint=checkpoint, ibvs_gain=args.ibvs_gain)
+                policy = make_controller(controller, env, checkpoint=checkpoint, ibvs_gain=args.ibvs_gain, trim=trim)
                 summary, episodes = evaluate(env, policy, args.episodes, args.seed_offset, desc=name,
                                              record_first=True)
             results[name] = summary

@@ -6,9 +6,9 @@
 Reads the demo states (the mink expert's episodes, DART noise) and, per checkpoint, on the demo
 states inside the success threshold (||e|| < E_THRESH, "in") and outside it ("out"):
 
-- ``rest_px``: the error at which the deterministic action is zero with the camera at rest
-  (a(t-1) = 0, gamma = the median in-threshold score), found by Newton steps from e = 0; a policy
-  that commands motion at the goal stops short of it by this much (px);
+- ``rest_px``: the median over "in" states of ||e0||, the error at which the deterministic action
+  is zero with the camera at rest (a(t-1) = 0, the state's score; ``pipeline.rl.rest_point``); a
+  policy that commands motion at the goal stops short of it by this much (px);
 - ``action_gap_in``: mean |tanh(mu(s)) - expert label| per axis on "in" states (action units);
 - ``std_in``: the mean std of the pre-tanh Gaussian on "in" states, and ``jitter_px_in`` the
   per-step image motion it causes (``std_in`` x ``px_per_action``, measured from the demos as the
@@ -36,6 +36,7 @@ import tyro  # noqa: E402
 
 from pipeline.perception.servo_state import HALF_IMAGE_PX  # noqa: E402
 from pipeline.rl.demos import demo_buffer  # noqa: E402
+from pipeline.rl.rest_point import rest_error  # noqa: E402
 from pipeline.rl.sac import SACAgent  # noqa: E402
 
 
@@ -55,17 +56,6 @@ def px_per_action(demos) -> float:
     return float(-(d_error * action).sum() / (action * action).sum())
 
 
-def rest_error_px(agent: SACAgent, gamma: float, steps: int = 20) -> float:
-    """||e|| (px) where the deterministic action is 0 with a(t-1) = 0 (Newton's method from e = 0)."""
-    error = torch.zeros(2)
-    for _ in range(steps):
-        def action(e):
-            return torch.tanh(agent.actor(torch.cat([e, torch.tensor([gamma, 0.0, 0.0])])[None])[0])[0]
-        jacobian = torch.autograd.functional.jacobian(action, error)
-        error = (error - torch.linalg.solve(jacobian, action(error).detach())).detach()
-    return float(torch.linalg.norm(error) * HALF_IMAGE_PX)
-
-
 def diagnose(agent: SACAgent, obs: torch.Tensor, expert_action: torch.Tensor, gain_px: float) -> dict:
     e_thresh = agent.cfg.e_thresh
     error = torch.linalg.norm(obs[:, :2], dim=-1)
@@ -80,7 +70,7 @@ def diagnose(agent: SACAgent, obs: torch.Tensor, expert_action: torch.Tensor, ga
     q_in, e_in_px = q[inside].numpy(), error[inside].numpy() * HALF_IMAGE_PX
     std_in = float(log_std[inside].exp().mean())
     return dict(
-        rest_px=round(rest_error_px(agent, float(obs[inside, 2].median())), 3),
+        rest_px=round(float(torch.linalg.norm(rest_error(agent, obs[inside]), dim=-1).median()) * HALF_IMAGE_PX, 3),
         action_gap_in=round(float((action.detach() - expert_action)[inside].abs().mean()), 4),
         std_in=round(std_in, 4), jitter_px_in=round(std_in * gain_px, 3), alpha=round(agent.alpha, 4),
         q_slope_in=round(float(np.polyfit(e_in_px, q_in, 1)[0]), 4),

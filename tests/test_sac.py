@@ -160,6 +160,47 @@ def test_bc_pretraining_imitates_a_linear_expert():
     assert abs(log_std.mean().item() - agent.bc_log_std) < 0.1
 
 
+REST = np.array([0.02, -0.01], dtype=np.float32)
+"""The rest point of a biased expert, normalised (2.6 px, -1.3 px)."""
+
+
+def biased_bc_agent(**config) -> SACAgent:
+    """An actor cloned from a = clip(3 (e - REST)): it servoes to REST instead of the goal."""
+    obs = np.random.default_rng(0).uniform(-0.2, 0.2, (4096, 5)).astype(np.float32)
+    action = np.clip(3.0 * (obs[:, :2] - REST), -1.0, 1.0)
+    agent = SACAgent(SACConfig(**{**SMALL, "bc_steps": 1500, **config}))
+    agent.pretrain_actor(ReplayBuffer.from_arrays(obs, action, -np.ones(4096), obs, np.zeros(4096), is_demo=True))
+    return agent
+
+
+def test_rest_error_finds_the_actors_rest_point_and_the_trim_removes_it():
+    from pipeline.rl.rest_point import TrimmedPolicy, rest_error
+
+    agent = biased_bc_agent()
+    states = torch.as_tensor(np.random.default_rng(1).uniform(-0.2, 0.2, (64, 5)).astype(np.float32))
+    assert np.allclose(rest_error(agent, states).numpy(), REST, atol=0.003)
+    at_goal = torch.zeros(1, 5)
+    at_goal[0, 2] = 0.1  # a score; error and a(t-1) zero
+    plain = agent.act(at_goal.numpy(), deterministic=True)[0]
+    trimmed = TrimmedPolicy(agent)({"state": at_goal})[0].numpy()
+    assert np.allclose(plain, -3.0 * REST, atol=0.01)  # commands motion at the goal
+    assert np.abs(trimmed).max() < 0.005  # stops there
+
+
+def test_goal_rest_term_pulls_the_rest_point_to_the_goal():
+    from pipeline.rl.rest_point import rest_error
+
+    states = torch.as_tensor(np.random.default_rng(1).uniform(-0.2, 0.2, (256, 5)).astype(np.float32))
+    batch = random_buffer(256).sample(256, torch.Generator().manual_seed(0))
+    drift = {}
+    for weight in (0.0, 10.0):
+        agent = biased_bc_agent(goal_rest_weight=weight)
+        for _ in range(100):
+            agent._step(agent.actor_opt, agent.actor_loss(batch)[0])
+        drift[weight] = float(torch.linalg.norm(rest_error(agent, states), dim=-1).median())
+    assert drift[10.0] < 0.3 * np.linalg.norm(REST) and drift[10.0] < 0.5 * drift[0.0]
+
+
 def test_critic_pretraining_fits_demo_returns():
     """One-step episodes with reward -1: the pretrained Q of demo actions is -1 everywhere."""
     agent = SACAgent(SACConfig(**SMALL, critic_pretrain_steps=300))

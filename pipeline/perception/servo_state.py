@@ -40,6 +40,15 @@ SCALE_ACTION_DIM = 3
 REWARD_SOURCES = ("true", "matcher")
 
 
+def state_layout(action_dim: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Where s(t) holds (the error to the goal: e_x, e_y[, e_s]; a(t-1)) for an ``action_dim``-axis
+    action; both are zero with the camera at rest at the goal, entry 2 (gamma) is not."""
+    with_scale = action_dim == SCALE_ACTION_DIM
+    error = (0, 1, 3) if with_scale else (0, 1)
+    first_action = 3 + with_scale
+    return error, tuple(range(first_action, first_action + action_dim))
+
+
 class ServoStateWrapper(gym.Wrapper):
     """Adds the matcher-based policy state to the (batched, torch) ``UR5eVisualServo-v1`` obs."""
 

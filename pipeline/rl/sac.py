@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pipeline.rl.buffer import Batch
+from pipeline.rl.rest_point import at_goal_at_rest
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 Reward = Literal["paper", "precision"]
@@ -74,6 +75,16 @@ class SACConfig:
     """Actor pretraining (BC) steps of the warm start."""
     critic_pretrain_steps: int = 3000
     """Critic pretraining steps of the warm start (on demo transitions)."""
+    goal_rest_weight: float = 0.0
+    """Weight of the goal-rest term of the fine-tuning actor loss: ||tanh(mu(s))||^2 on every batch
+    state moved to the goal at rest (errors and a(t-1) set to 0, the score kept), so the actor's
+    rest point stays at the goal while Eq. 4 pays nothing below the threshold (rl/rest_point.py).
+    0: off."""
+    error_dims: tuple[int, ...] = (0, 1)
+    """State entries holding the error to the goal (e_x, e_y[, e_s]); the training loop sets them
+    from the env (``servo_state.state_layout``)."""
+    previous_action_dims: tuple[int, ...] = (3, 4)
+    """State entries holding a(t-1); the training loop sets them from the env."""
     reward: Reward = "paper"
     """Reward the critics learn. ``paper``: the env's reward as is (Eq. 4: -1 while ||e|| >= e_thresh,
     else 0); ``precision``: plus ``-precision_weight * ||e(s')|| / e_thresh`` while ||e(s')|| < e_thresh,
@@ -193,7 +204,8 @@ class SACAgent:
 
     def actor_loss(self, batch: Batch) -> tuple[Tensor, Tensor]:
         """E[alpha * log pi(a|s) - min_i Q_i(s, a)], and log pi (detached). With ``bc_weight > 0``
-        (TD3+BC, Fujimoto & Gu 2021): that term / mean|Q| + bc_weight * BC MSE on the demo samples."""
+        (TD3+BC, Fujimoto & Gu 2021): that term / mean|Q| + bc_weight * BC MSE on the demo samples.
+        With ``goal_rest_weight > 0``: + goal_rest_weight * mean ||tanh(mu)||^2 at the goal at rest."""
         mean, log_std = self.actor(batch.obs)
         action, log_prob = sample_tanh_gaussian(mean, log_std, self.generator)
         q = self.critic(batch.obs, action).min(0).values
@@ -202,6 +214,9 @@ class SACAgent:
             demo = batch.is_demo
             bc = F.mse_loss(torch.tanh(mean[demo]), batch.action[demo])
             loss = loss / q.abs().mean().detach() + self.cfg.bc_weight * bc
+        if self.cfg.goal_rest_weight > 0:
+            rest = at_goal_at_rest(batch.obs, self.cfg.error_dims, self.cfg.previous_action_dims)
+            loss = loss + self.cfg.goal_rest_weight * torch.tanh(self.actor(rest)[0]).pow(2).sum(-1).mean()
         return loss, log_prob.detach()
 
     def alpha_loss(self, log_prob: Tensor) -> Tensor:

@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from pipeline.evaluation import EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate
 from pipeline.perception import MatcherName
+from pipeline.perception.servo_state import state_layout
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
 from pipeline.rl.sac import SACAgent, SACConfig
 from pipeline.rollout import Episode, Step, run_episodes
@@ -181,9 +182,11 @@ def train(cfg: TrainConfig) -> dict:
     env_kwargs = dict(variant=cfg.variant, num_distractors=cfg.num_distractors, **horizon)
     env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
     eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
+    action_dim = env.unwrapped.single_action_space.shape[0]
+    error_dims, previous_action_dims = state_layout(action_dim)
     sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed, "obs_dim": env.single_state_space.shape[0],
-                           "e_thresh": env.unwrapped.E_THRESH,
-                           "action_dim": env.unwrapped.single_action_space.shape[0],
+                           "e_thresh": env.unwrapped.E_THRESH, "action_dim": action_dim,
+                           "error_dims": error_dims, "previous_action_dims": previous_action_dims,
                            **({"bc_weight": cfg.warmstart.td3_bc_weight} if cfg.bc_warmstart else {})})
     if state is not None:
         agent = SACAgent.from_state_dict(state["agent"])

@@ -1,0 +1,71 @@
+"""Where a learned servo actor comes to rest, and trimming it so that it rests at the goal.
+
+The paper's reward (Eq. 4) is flat below the success threshold, so nothing the agent is trained on
+fixes its **rest point**: the error e0 at which the deterministic action tanh(mu(s)) is zero with
+the camera at rest (a(t-1) = 0). A servo stops where its action is zero, so e0 is the final error
+it converges to; online fine-tuning let it drift from 0.2-0.35 px (BC) to 0.2-1.6 px
+(docs/design.md, "Fine-tuning precision"). Two remedies use the one fact the task does fix below
+the threshold, "at the goal, stop":
+
+- training: ``SACConfig.goal_rest_weight`` adds ||tanh(mu(at_goal_at_rest(s)))||^2 to the actor loss;
+- deployment: ``TrimmedPolicy`` feeds the actor e + e0(s) instead of e, which moves its rest point
+  to e = 0 without changing its gain (the local slope) - as a pilot trims out a steady bias.
+  It needs the actor only: no camera model, no image Jacobian.
+
+Errors are normalised (pixels / 128, image x right, y down; e_s a log scale ratio), as in s(t).
+The state entries involved are ``SACConfig.error_dims`` and ``SACConfig.previous_action_dims``
+(``pipeline.perception.servo_state.state_layout``).
+"""
+
+import torch
+from torch import Tensor
+from torch.func import jacrev, vmap
+
+
+def at_goal_at_rest(state: Tensor, error_dims: tuple[int, ...], previous_action_dims: tuple[int, ...]) -> Tensor:
+    """``state`` (N, obs_dim) with the error and a(t-1) set to 0 (the camera at rest at the goal),
+    the matcher score kept."""
+    rest = state.clone()
+    rest[:, list(error_dims) + list(previous_action_dims)] = 0
+    return rest
+
+
+def rest_error(agent, state: Tensor, iterations: int = 6) -> Tensor:
+    """The rest point e0 (N, len(error_dims)), normalised: the error at which ``agent``'s
+    deterministic action is zero at rest (a(t-1) = 0, the score of ``state``), by Newton's method
+    from e = 0. Each step is clipped to ||e0|| <= e_thresh: a trim never moves the goal by more than
+    the success threshold (for an actor with no rest point near the goal, e0 stays at that bound)."""
+    cfg = agent.cfg
+    if len(cfg.error_dims) != cfg.action_dim:
+        raise ValueError(f"the rest point needs as many error entries as actions; error_dims {cfg.error_dims}, "
+                         f"action_dim {cfg.action_dim}")
+    base = at_goal_at_rest(state.float(), cfg.error_dims, cfg.previous_action_dims)
+    select = torch.zeros(len(cfg.error_dims), base.shape[-1])
+    select[range(len(cfg.error_dims)), list(cfg.error_dims)] = 1.0
+
+    def action(error: Tensor, rest: Tensor) -> Tensor:
+        return torch.tanh(agent.actor(rest + error @ select)[0])
+
+    error = torch.zeros(base.shape[0], len(cfg.error_dims))
+    with torch.no_grad():
+        for _ in range(iterations):
+            jacobian = vmap(jacrev(action))(error, base)
+            step = torch.linalg.lstsq(jacobian, vmap(action)(error, base)[..., None]).solution[..., 0]
+            error = error - step
+            norm = torch.linalg.norm(error, dim=-1, keepdim=True)
+            error = error * torch.clamp(cfg.e_thresh / norm.clamp_min(1e-12), max=1.0)
+    return error
+
+
+class TrimmedPolicy:
+    """The deterministic actor of ``agent`` on obs["state"] with its rest point moved to the goal:
+    a = tanh(mu(s + e0(s) on the error entries)), so that a = 0 at e = 0 at rest."""
+
+    def __init__(self, agent):
+        self.agent = agent
+
+    def __call__(self, obs: dict) -> Tensor:
+        state = torch.as_tensor(obs["state"], dtype=torch.float32).cpu()
+        shifted = state.clone()
+        shifted[:, list(self.agent.cfg.error_dims)] += rest_error(self.agent, state)
+        return torch.as_tensor(self.agent.act(shifted, deterministic=True), dtype=torch.float32)
