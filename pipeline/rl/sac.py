@@ -79,7 +79,7 @@ class SACConfig:
     """Weight of the goal-rest term of the fine-tuning actor loss: ||tanh(mu(s))||^2 on every batch
     state moved to the goal at rest (errors and a(t-1) set to 0, the score kept), so the actor's
     rest point stays at the goal while Eq. 4 pays nothing below the threshold (rl/rest_point.py).
-    0: off."""
+    0: off; the warm start sets it (``WarmStartConfig.goal_rest_weight`` in rl/train.py)."""
     error_dims: tuple[int, ...] = (0, 1)
     """State entries holding the error to the goal (e_x, e_y[, e_s]); the training loop sets them
     from the env (``servo_state.state_layout``)."""

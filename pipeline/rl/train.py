@@ -68,6 +68,11 @@ class WarmStartConfig:
     Without it the BC actor was wrecked within one online episode (docs/design.md)."""
     demo_fraction: float = 0.5
     """Share of demo transitions in every fine-tuning batch (RLPD: 0.5)."""
+    goal_rest_weight: float = 10.0
+    """Weight of the goal-rest term of the fine-tuning actor loss (becomes
+    ``SACConfig.goal_rest_weight``; 0: off): the actor must command no motion at the goal at rest.
+    Eq. 4 pays nothing below the threshold, and without the term fine-tuning let the servo's final
+    error grow 2-3x over BC's (docs/design.md, "Fine-tuning precision")."""
 
 
 @dataclass
@@ -117,12 +122,15 @@ class TrainConfig:
 
 
 def run_settings(cfg: TrainConfig) -> dict:
-    """``cfg`` as a flat JSON-like dict (``sac.*`` nested fields, paths absolute), without ``out``."""
+    """``cfg`` as a flat JSON-like dict (``sac.*`` and ``warmstart.*`` nested fields, paths absolute),
+    without ``out``."""
     flat = json.loads(json.dumps(asdict(cfg), default=str))
     flat.pop("out")
     if cfg.demos is not None:
         flat["demos"] = str(Path(cfg.demos).resolve())
-    return {**{k: v for k, v in flat.items() if k != "sac"}, **{f"sac.{k}": v for k, v in flat["sac"].items()}}
+    nested = ("sac", "warmstart")
+    return {**{k: v for k, v in flat.items() if k not in nested},
+            **{f"{group}.{k}": v for group in nested for k, v in flat[group].items()}}
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -187,7 +195,8 @@ def train(cfg: TrainConfig) -> dict:
     sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed, "obs_dim": env.single_state_space.shape[0],
                            "e_thresh": env.unwrapped.E_THRESH, "action_dim": action_dim,
                            "error_dims": error_dims, "previous_action_dims": previous_action_dims,
-                           **({"bc_weight": cfg.warmstart.td3_bc_weight} if cfg.bc_warmstart else {})})
+                           **({"bc_weight": cfg.warmstart.td3_bc_weight,
+                               "goal_rest_weight": cfg.warmstart.goal_rest_weight} if cfg.bc_warmstart else {})})
     if state is not None:
         agent = SACAgent.from_state_dict(state["agent"])
         online = ReplayBuffer.from_state_dict(state["online"])
