@@ -9,6 +9,9 @@ states inside the success threshold (||e|| < E_THRESH, "in") and outside it ("ou
 - ``rest_px``: the median over "in" states of ||e0||, the error at which the deterministic action
   is zero with the camera at rest (a(t-1) = 0, the state's score; ``pipeline.rl.rest_point``); a
   policy that commands motion at the goal stops short of it by this much (px);
+- ``gain_in``: the servo's gain at its rest point (mean diagonal of d tanh(mu) / d e, action units
+  per normalised error; IBVS in ``evaluate.py`` uses 10), and ``contraction_in`` the share of the
+  error left after one step there, 1 - gain x ``px_per_action`` / 128 (IBVS: 0.73);
 - ``action_gap_in``: mean |tanh(mu(s)) - expert label| per axis on "in" states (action units);
 - ``std_in``: the mean std of the pre-tanh Gaussian on "in" states, and ``jitter_px_in`` the
   per-step image motion it causes (``std_in`` x ``px_per_action``, measured from the demos as the
@@ -36,7 +39,7 @@ import tyro  # noqa: E402
 
 from pipeline.perception.servo_state import HALF_IMAGE_PX  # noqa: E402
 from pipeline.rl.demos import demo_buffer  # noqa: E402
-from pipeline.rl.rest_point import rest_error  # noqa: E402
+from pipeline.rl.rest_point import gain_at_rest, rest_error  # noqa: E402
 from pipeline.rl.sac import SACAgent  # noqa: E402
 
 
@@ -69,8 +72,10 @@ def diagnose(agent: SACAgent, obs: torch.Tensor, expert_action: torch.Tensor, ga
     cos = torch.nn.functional.cosine_similarity(grad, obs[:, :2], dim=-1)
     q_in, e_in_px = q[inside].numpy(), error[inside].numpy() * HALF_IMAGE_PX
     std_in = float(log_std[inside].exp().mean())
+    gain = float(torch.diagonal(gain_at_rest(agent, obs[inside]), dim1=-2, dim2=-1).mean())
     return dict(
         rest_px=round(float(torch.linalg.norm(rest_error(agent, obs[inside]), dim=-1).median()) * HALF_IMAGE_PX, 3),
+        gain_in=round(gain, 2), contraction_in=round(1 - gain * gain_px / HALF_IMAGE_PX, 3),
         action_gap_in=round(float((action.detach() - expert_action)[inside].abs().mean()), 4),
         std_in=round(std_in, 4), jitter_px_in=round(std_in * gain_px, 3), alpha=round(agent.alpha, 4),
         q_slope_in=round(float(np.polyfit(e_in_px, q_in, 1)[0]), 4),

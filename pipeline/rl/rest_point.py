@@ -30,11 +30,9 @@ def at_goal_at_rest(state: Tensor, error_dims: tuple[int, ...], previous_action_
     return rest
 
 
-def rest_error(agent, state: Tensor, iterations: int = 6) -> Tensor:
-    """The rest point e0 (N, len(error_dims)), normalised: the error at which ``agent``'s
-    deterministic action is zero at rest (a(t-1) = 0, the score of ``state``), by Newton's method
-    from e = 0. Each step is clipped to ||e0|| <= e_thresh: a trim never moves the goal by more than
-    the success threshold (for an actor with no rest point near the goal, e0 stays at that bound)."""
+def _action_of_error(agent, state: Tensor):
+    """(f, base): f(error, rest) = tanh(mu) of one state moved to rest with its error entries set to
+    ``error``; base the batch moved to the goal at rest."""
     cfg = agent.cfg
     if len(cfg.error_dims) != cfg.action_dim:
         raise ValueError(f"the rest point needs as many error entries as actions; error_dims {cfg.error_dims}, "
@@ -45,16 +43,32 @@ def rest_error(agent, state: Tensor, iterations: int = 6) -> Tensor:
 
     def action(error: Tensor, rest: Tensor) -> Tensor:
         return torch.tanh(agent.actor(rest + error @ select)[0])
+    return action, base
 
-    error = torch.zeros(base.shape[0], len(cfg.error_dims))
+
+def rest_error(agent, state: Tensor, iterations: int = 6) -> Tensor:
+    """The rest point e0 (N, len(error_dims)), normalised: the error at which ``agent``'s
+    deterministic action is zero at rest (a(t-1) = 0, the score of ``state``), by Newton's method
+    from e = 0. Each step is clipped to ||e0|| <= e_thresh: a trim never moves the goal by more than
+    the success threshold (for an actor with no rest point near the goal, e0 stays at that bound)."""
+    action, base = _action_of_error(agent, state)
+    error = torch.zeros(base.shape[0], len(agent.cfg.error_dims))
     with torch.no_grad():
         for _ in range(iterations):
             jacobian = vmap(jacrev(action))(error, base)
             step = torch.linalg.lstsq(jacobian, vmap(action)(error, base)[..., None]).solution[..., 0]
             error = error - step
             norm = torch.linalg.norm(error, dim=-1, keepdim=True)
-            error = error * torch.clamp(cfg.e_thresh / norm.clamp_min(1e-12), max=1.0)
+            error = error * torch.clamp(agent.cfg.e_thresh / norm.clamp_min(1e-12), max=1.0)
     return error
+
+
+def gain_at_rest(agent, state: Tensor) -> Tensor:
+    """d tanh(mu) / d e at the rest point (N, action_dim, len(error_dims)): the servo's gain where it
+    stops, in action units per normalised error (the IBVS law a = k e has k I)."""
+    action, base = _action_of_error(agent, state)
+    with torch.no_grad():
+        return vmap(jacrev(action))(rest_error(agent, state), base)
 
 
 class TrimmedPolicy:
