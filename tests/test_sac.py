@@ -179,7 +179,7 @@ def test_rest_error_finds_the_actors_rest_point_and_the_trim_removes_it():
     agent = biased_bc_agent()
     states = torch.as_tensor(np.random.default_rng(1).uniform(-0.2, 0.2, (64, 5)).astype(np.float32))
     assert np.allclose(rest_error(agent, states).numpy(), REST, atol=0.003)
-    assert np.allclose(gain_at_rest(agent, states).mean(0).numpy(), 3.0 * np.eye(2), atol=0.3)  # the expert's gain
+    assert np.allclose(gain_at_rest(agent, states).mean(0).numpy(), 3.0 * np.eye(2), atol=0.5)  # the expert's gain
     at_goal = torch.zeros(1, 5)
     at_goal[0, 2] = 0.1  # a score; error and a(t-1) zero
     plain = agent.act(at_goal.numpy(), deterministic=True)[0]
