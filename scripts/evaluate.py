@@ -9,11 +9,12 @@ For each controller: success rate, median final pixel error, median steps to thr
 return; then the final pixel errors side by side (median, quartiles, and the share of episodes
 that ended closer to the goal than --reference did on the same seed; default reference: the first
 checkpoint, e.g. BC beside BC + SAC). Writes results.json, final_error.json, results.md (both
-tables) and a servoing strip per controller (first episode, the matcher's peak marked) to --out;
+tables), episodes.csv (one row per controller and episode) and a servoing strip per controller (first episode, the matcher's peak marked) to --out;
 prints one JSON line per controller, one with the final-error comparison, the last line being all
 summaries together.
 """
 
+import csv
 import json
 import sys
 from dataclasses import asdict, dataclass
@@ -140,6 +141,11 @@ def main(argv=None) -> dict:
             env.close()
     comparison = final_error_comparison(episodes_by_name, args.reference)
     (args.out / "results.json").write_text(json.dumps(results, indent=2))
+    with open(args.out / "episodes.csv", "w", newline="") as f:
+        rows = [dict(controller=name, **e.metrics()) for name, eps in episodes_by_name.items() for e in eps]
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
     (args.out / "final_error.json").write_text(json.dumps(dict(reference=args.reference, **comparison), indent=2))
     (args.out / "results.md").write_text(markdown_table(results) + "\n" + final_error_table(comparison, args.reference))
     print(json.dumps({"final_px_error": comparison, "reference": args.reference}))
