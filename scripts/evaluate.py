@@ -10,8 +10,8 @@ return; then the final pixel errors side by side (median, quartiles, and the sha
 that ended closer to the goal than --reference did on the same seed; default reference: the first
 checkpoint, e.g. BC beside BC + SAC). Writes results.json, final_error.json, results.md (both
 tables), episodes.csv (one row per controller and episode) and a servoing strip per controller
-(first episode, the matcher's peak marked) to --out; prints one JSON line per controller, one with the final-error comparison, the last line being all
-summaries together.
+(first episode, the matcher's peak marked) to --out; prints one JSON line per controller, one
+with the final-error comparison, the last line being all summaries together.
 """
 
 import csv
