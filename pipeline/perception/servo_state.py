@@ -40,13 +40,17 @@ SCALE_ACTION_DIM = 3
 REWARD_SOURCES = ("true", "matcher")
 
 
-def state_layout(action_dim: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+def state_layout(action_dim: int, history: int = 0) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """Where s(t) holds (the error to the goal: e_x, e_y[, e_s]; a(t-1)) for an ``action_dim``-axis
-    action; both are zero with the camera at rest at the goal, entry 2 (gamma) is not."""
+    action, for every one of the ``history`` + 1 stacked steps (oldest first; the error entries in
+    the order e_x, e_y[, e_s] per step). Both are zero with the camera at rest at the goal; gamma
+    (entry 2 of each step) is not."""
     with_scale = action_dim == SCALE_ACTION_DIM
+    step = 3 + with_scale + action_dim
     error = (0, 1, 3) if with_scale else (0, 1)
-    first_action = 3 + with_scale
-    return error, tuple(range(first_action, first_action + action_dim))
+    action = tuple(range(3 + with_scale, step))
+    return (tuple(k * step + i for k in range(history + 1) for i in error),
+            tuple(k * step + i for k in range(history + 1) for i in action))
 
 
 class ServoStateWrapper(gym.Wrapper):

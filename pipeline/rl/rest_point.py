@@ -34,12 +34,12 @@ def _action_of_error(agent, state: Tensor):
     """(f, base): f(error, rest) = tanh(mu) of one state moved to rest with its error entries set to
     ``error``; base the batch moved to the goal at rest."""
     cfg = agent.cfg
-    if len(cfg.error_dims) != cfg.action_dim:
-        raise ValueError(f"the rest point needs as many error entries as actions; error_dims {cfg.error_dims}, "
-                         f"action_dim {cfg.action_dim}")
+    if len(cfg.error_dims) % cfg.action_dim:
+        raise ValueError(f"the rest point needs as many error components as actions (per stacked step); "
+                         f"error_dims {cfg.error_dims}, action_dim {cfg.action_dim}")
     base = at_goal_at_rest(state.float(), cfg.error_dims, cfg.previous_action_dims)
-    select = torch.zeros(len(cfg.error_dims), base.shape[-1])
-    select[range(len(cfg.error_dims)), list(cfg.error_dims)] = 1.0
+    select = torch.zeros(cfg.action_dim, base.shape[-1])  # one error value into every stacked step's slot
+    select[[i % cfg.action_dim for i in range(len(cfg.error_dims))], list(cfg.error_dims)] = 1.0
 
     def action(error: Tensor, rest: Tensor) -> Tensor:
         return torch.tanh(agent.actor(rest + error @ select)[0])
@@ -47,12 +47,12 @@ def _action_of_error(agent, state: Tensor):
 
 
 def rest_error(agent, state: Tensor, iterations: int = 6) -> Tensor:
-    """The rest point e0 (N, len(error_dims)), normalised: the error at which ``agent``'s
-    deterministic action is zero at rest (a(t-1) = 0, the score of ``state``), by Newton's method
-    from e = 0. Each step is clipped to ||e0|| <= e_thresh: a trim never moves the goal by more than
+    """The rest point e0 (N, action_dim), normalised: the error at which ``agent``'s deterministic
+    action is zero at rest (a(t-1) = 0 and, with a stacked history, every step the same; the score
+    of ``state``), by Newton's method from e = 0. Each step is clipped to ||e0|| <= e_thresh: a trim never moves the goal by more than
     the success threshold (for an actor with no rest point near the goal, e0 stays at that bound)."""
     action, base = _action_of_error(agent, state)
-    error = torch.zeros(base.shape[0], len(agent.cfg.error_dims))
+    error = torch.zeros(base.shape[0], agent.cfg.action_dim)
     with torch.no_grad():
         for _ in range(iterations):
             jacobian = vmap(jacrev(action))(error, base)
@@ -64,7 +64,7 @@ def rest_error(agent, state: Tensor, iterations: int = 6) -> Tensor:
 
 
 def gain_at_rest(agent, state: Tensor) -> Tensor:
-    """d tanh(mu) / d e at the rest point (N, action_dim, len(error_dims)): the servo's gain where it
+    """d tanh(mu) / d e at the rest point (N, action_dim, action_dim): the servo's gain where it
     stops, in action units per normalised error (the IBVS law a = k e has k I)."""
     action, base = _action_of_error(agent, state)
     with torch.no_grad():
@@ -73,13 +73,16 @@ def gain_at_rest(agent, state: Tensor) -> Tensor:
 
 class TrimmedPolicy:
     """The deterministic actor of ``agent`` on obs["state"] with its rest point moved to the goal:
-    a = tanh(mu(s + e0(s) on the error entries)), so that a = 0 at e = 0 at rest."""
+    a = tanh(mu(s + e0(s) on the error entries of every stacked step)), so that a = 0 at e = 0 at
+    rest."""
 
     def __init__(self, agent):
         self.agent = agent
 
     def __call__(self, obs: dict) -> Tensor:
         state = torch.as_tensor(obs["state"], dtype=torch.float32).cpu()
+        cfg = self.agent.cfg
         shifted = state.clone()
-        shifted[:, list(self.agent.cfg.error_dims)] += rest_error(self.agent, state)
+        steps = len(cfg.error_dims) // cfg.action_dim
+        shifted[:, list(cfg.error_dims)] += rest_error(self.agent, state).repeat(1, steps)
         return torch.as_tensor(self.agent.act(shifted, deterministic=True), dtype=torch.float32)
