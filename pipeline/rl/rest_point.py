@@ -50,7 +50,8 @@ def rest_error(agent, state: Tensor, iterations: int = 6) -> Tensor:
     """The rest point e0 (N, action_dim), normalised: the error at which ``agent``'s deterministic
     action is zero at rest (a(t-1) = 0 and, with a stacked history, every step the same; the score
     of ``state``), by Newton's method from e = 0. Each step is clipped to ||e0|| <= e_thresh: a trim
-    never moves the goal by more than the success threshold (for an actor with no rest point near the goal, e0 stays at that bound)."""
+    never moves the goal by more than the success threshold (for an actor with no rest point near
+    the goal, e0 stays at that bound)."""
     action, base = _action_of_error(agent, state)
     error = torch.zeros(base.shape[0], agent.cfg.action_dim)
     with torch.no_grad():
