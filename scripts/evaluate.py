@@ -114,7 +114,8 @@ def main(argv=None) -> dict:
         env = make_env(num_envs=args.num_envs)
     results, episodes_by_name = {}, {}
     try:
-        runs = [(label, "checkpoint", path, False) for label, path in checkpoints.items() if "checkpoint" in controllers]
+        runs = [(label, "checkpoint", path, False) for label, path in checkpoints.items()
+                if "checkpoint" in controllers]
         runs += [(f"{label}+trim", "checkpoint", path, True) for label, _, path, _ in runs] if args.trim else []
         runs += [(name, name, None, False) for name in controllers if name != "checkpoint"]
         for name, controller, checkpoint, trim in runs:
