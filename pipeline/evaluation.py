@@ -25,9 +25,9 @@ CONTROLLERS = ("checkpoint", "expert", "ibvs", "random")
 
 
 def agent_policy(agent) -> Policy:
-    """Deterministic SAC policy on ``obs["state"]``."""
+    """Deterministic SAC policy on the agent's input (``obs["state"]``; the pixel agent adds ``obs["pixels"]``)."""
     def policy(obs: dict) -> torch.Tensor:
-        return torch.as_tensor(agent.act(obs["state"], deterministic=True), dtype=torch.float32)
+        return torch.as_tensor(agent.act_on(obs, deterministic=True), dtype=torch.float32)
     return policy
 
 

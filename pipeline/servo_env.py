@@ -2,7 +2,9 @@
 
 ``make_servo_env(matcher, variant=..., num_envs=N)`` returns an env whose ``reset``/``step`` take
 and give batched torch tensors (leading dim ``num_envs``) in ManiSkill's observation layout plus
-``obs["state"]`` (the policy state s(t), see ``ServoStateWrapper``) and ``obs["matched_px"]``, and
+``obs["state"]`` (the policy state s(t), see ``ServoStateWrapper``) and ``obs["matched_px"]`` -
+or, with ``observation="pixels"``, ``obs["pixels"]`` and ``obs["state"]`` = a(t-1) for the
+end-to-end pixel agent (``pipeline.pixel_state.PixelStateWrapper``; no matcher runs) - and
 that never resets by itself: callers reset finished envs with ``reset(seed=[...],
 options={"env_idx": [...]})`` (``pipeline.rollout.run_episodes`` does).
 
@@ -27,9 +29,11 @@ from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 import tasks
 from pipeline.perception import DEFAULT_MATCHER, SCALE_MATCHER
 from pipeline.perception.servo_state import ServoStateWrapper
+from pipeline.pixel_state import PixelStateWrapper
 from tasks.visual_servo import CONTROL_MODES
 
 SIM_BACKENDS = ("physx_cpu", "physx_cuda")
+OBSERVATIONS = ("matcher", "pixels")
 
 
 def default_matcher(variant: str = "default", control_mode: str | None = None) -> str:
@@ -40,8 +44,9 @@ def default_matcher(variant: str = "default", control_mode: str | None = None) -
 
 def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_envs: int = 1,
                    sim_backend: str = "physx_cpu", num_distractors: int = 4, reward_source: str = "true",
-                   obs_mode: str = "rgb", matcher_device: str | None = None, **task_kwargs):
-    """The servo task with the matcher state (see the module docstring).
+                   obs_mode: str = "rgb", matcher_device: str | None = None, observation: str = "matcher",
+                   image_size: int = 64, **task_kwargs):
+    """The servo task with the matcher state, or with pixels (see the module docstring).
 
     Args:
         matcher: matcher name (``pipeline.perception.MATCHER_NAMES``); None: ``default_matcher``.
@@ -51,7 +56,14 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
         num_distractors, obs_mode, **task_kwargs: passed to the task (``gym.make``).
         reward_source: ``"true"`` (task reward) or ``"matcher"`` (Eq. 4 on the matcher's error).
         matcher_device: torch device of the deep matcher (default: ``cuda`` on the GPU backend).
+        observation: ``"matcher"`` (``ServoStateWrapper``) or ``"pixels"`` (``PixelStateWrapper``;
+            ``matcher`` is then unused).
+        image_size: side of the downsampled images with ``observation="pixels"``.
     """
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+    if observation == "pixels" and reward_source != "true":
+        raise ValueError("observation='pixels' runs no matcher, so reward_source must be 'true'")
     if variant not in CONTROL_MODES:
         raise ValueError(f"unknown variant {variant!r}; choose from {tuple(CONTROL_MODES)}")
     if num_envs < 1:
@@ -60,17 +72,20 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
         raise ValueError(f"sim_backend must be one of {SIM_BACKENDS}, got {sim_backend!r}")
     matcher = matcher or default_matcher(variant, task_kwargs.get("control_mode"))
     kwargs = dict(matcher=matcher, variant=variant, num_distractors=num_distractors, reward_source=reward_source,
-                  obs_mode=obs_mode, **task_kwargs)
+                  obs_mode=obs_mode, observation=observation, image_size=image_size, **task_kwargs)
     if sim_backend == "physx_cpu" and num_envs > 1:
         return CPUProcessVectorEnv(num_envs, **kwargs)
     device = matcher_device or ("cuda" if sim_backend == "physx_cuda" else None)
     return _wrapped_task(num_envs=num_envs, sim_backend=sim_backend, matcher_device=device, **kwargs)
 
 
-def _wrapped_task(matcher: str, reward_source: str, matcher_device: str | None = None, **task_kwargs):
+def _wrapped_task(matcher: str, reward_source: str, matcher_device: str | None = None, observation: str = "matcher",
+                  image_size: int = 64, **task_kwargs):
     from pipeline.perception import make_matcher
 
     env = gym.make(tasks.ENV_ID, **task_kwargs)
+    if observation == "pixels":
+        return PixelStateWrapper(env, image_size)
     deep = {"device": matcher_device} if matcher_device and matcher.startswith(("cnn_", "hncc_")) else {}
     return ServoStateWrapper(env, matcher=make_matcher(matcher, **deep), reward_source=reward_source)
 
@@ -78,11 +93,12 @@ def _wrapped_task(matcher: str, reward_source: str, matcher_device: str | None =
 class _UnbatchedServoEnv(CPUGymWrapper):
     """A one-scene servo env as plain numpy, unbatched, for a vector-env worker process."""
 
-    def __init__(self, env: ServoStateWrapper):
+    def __init__(self, env: ServoStateWrapper | PixelStateWrapper):
         super().__init__(env)
+        added = ({"pixels": env.single_pixels_space} if isinstance(env, PixelStateWrapper)
+                 else {"matched_px": gym.spaces.Box(-np.inf, np.inf, (2,), dtype=np.float32)})
         self.observation_space = gym.spaces.Dict({
-            **self.base_env.single_observation_space.spaces, "state": env.single_state_space,
-            "matched_px": gym.spaces.Box(-np.inf, np.inf, (2,), dtype=np.float32)})
+            **self.base_env.single_observation_space.spaces, "state": env.single_state_space, **added})
 
 
 def _make_worker_env(kwargs: dict) -> _UnbatchedServoEnv:

@@ -1,9 +1,11 @@
-"""Train SAC on the matcher state s(t) = (e_x, e_y, gamma, a(t-1)) of UR5eVisualServo-v1.
+"""Train SAC on the matcher state s(t) = (e_x, e_y, gamma, a(t-1)) of UR5eVisualServo-v1, or
+(``--agent pixels``) the end-to-end pixel agent on the wrist and goal images plus a(t-1).
 
     python scripts/collect_demos.py --episodes 50 --noise 0.3        # demos (noise: recoveries)
     python scripts/train_sac.py --bc-warmstart --demos datasets/ur5e_servo_demos
     python scripts/train_sac.py --out runs/scratch                    # SAC from scratch
     python scripts/train_sac.py --bc-warmstart --resume               # continue runs/warm_seed0 after a kill
+    python scripts/train_sac.py --agent pixels --sac.utd-ratio 1 --sac.batch-size 128 --out runs/pixels
 
 Writes to --out: checkpoint.pt (resume), agent.pt and agent_bc.pt (evaluate.py --checkpoint),
 config.json, train_episodes.csv, eval.csv, return_vs_episodes.png, alpha_loss_vs_episodes.png,
@@ -47,6 +49,7 @@ def parse_args(argv=None) -> TrainConfig:
         ((out / CHECKPOINT).exists() and not args.resume,
          f"{out} already holds a run: pass --resume to continue it or choose another --out"),
         (args.resume and not (out / CHECKPOINT).exists(), f"--resume: no {CHECKPOINT} in {out}"),
+        (args.bc_warmstart and args.agent == "pixels", "--agent pixels has no warm start: drop --bc-warmstart"),
         (args.bc_warmstart and (args.demos is None or not (args.demos / "meta" / "info.json").is_file()),
          f"--demos {args.demos} is not a LeRobot dataset; record one with scripts/collect_demos.py"),
     ) if failed]

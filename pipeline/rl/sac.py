@@ -164,6 +164,11 @@ class SACAgent:
         action = torch.tanh(mean) if deterministic else sample_tanh_gaussian(mean, log_std, self.generator)[0]
         return action.numpy() if isinstance(state, np.ndarray) else action.to(obs.device)
 
+    def act_on(self, obs: dict, deterministic: bool = False) -> Tensor:
+        """``act`` on the env's observation dict: the policy input is ``obs["state"]`` (image agents
+        override this, see ``pipeline.rl.drq``)."""
+        return self.act(obs["state"], deterministic)
+
     # ------------------------------------------------------------------ losses
     def reward(self, batch: Batch) -> Tensor:
         """The reward of ``cfg.reward`` (B,): the batch's (env) reward, with ``"precision"`` plus a
@@ -269,8 +274,9 @@ class SACAgent:
                 "counters": dict(self.counters)}
 
     @classmethod
-    def from_state_dict(cls, state: dict) -> "SACAgent":
-        agent = cls(SACConfig(**state["config"]))
+    def from_state_dict(cls, state: dict, **init_kwargs) -> "SACAgent":
+        """The agent of ``state_dict``; ``init_kwargs`` go to the constructor of a subclass."""
+        agent = cls(SACConfig(**state["config"]), **init_kwargs)
         for name in ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt"):
             getattr(agent, name).load_state_dict(state[name])
         with torch.no_grad():

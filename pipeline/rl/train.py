@@ -1,4 +1,5 @@
-"""Online SAC training on the matcher state, with an optional BC warm start (train_sac.py).
+"""Online SAC training on the matcher state, with an optional BC warm start (train_sac.py); or,
+with ``agent="pixels"``, of the end-to-end pixel agent (``pipeline.rl.drq``, from scratch only).
 
 The loop, top to bottom (``train``):
 
@@ -27,6 +28,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -35,6 +37,7 @@ from tqdm import tqdm
 from pipeline.evaluation import EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate
 from pipeline.perception import MatcherName
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
+from pipeline.rl.drq import PixelConfig, PixelSACAgent
 from pipeline.rl.sac import SACAgent, SACConfig
 from pipeline.rollout import Episode, Step, run_episodes
 from pipeline.servo_env import default_matcher, make_servo_env
@@ -46,6 +49,7 @@ EPISODE_LOG = "train_episodes.csv"
 EVAL_LOG = "eval.csv"
 RESUMABLE = ("online_episodes", "final_eval_episodes")
 """Settings a resumed run may change (they extend the run or size its final evaluation)."""
+Agent = Literal["state", "pixels"]
 
 
 class CheckpointError(RuntimeError):
@@ -74,8 +78,12 @@ class TrainConfig:
     out: Path | None = None
     """Run directory: checkpoint.pt, agent.pt, agent_bc.pt, config.json, CSV logs, plots
     (None: runs/<warm|scratch>_seed<seed>)."""
+    agent: Agent = "state"
+    """``state``: SAC on the matcher state s(t); ``pixels``: end-to-end pixel SAC (DrQ-style conv
+    encoder on the wrist and goal images plus a(t-1); ``matcher`` is then unused; cheaper with
+    ``--sac.utd-ratio 1``, see docs/design.md "Perception ablation")."""
     bc_warmstart: bool = False
-    """Pretrain actor (BC) and critic on ``demos`` first, then mix demos into every batch."""
+    """Pretrain actor (BC) and critic on ``demos`` first, then mix demos into every batch (state agent only)."""
     demos: Path | None = Path("datasets/ur5e_servo_demos")
     """LeRobot dataset from collect_demos.py (read with ``bc_warmstart`` only)."""
     online_episodes: int = 100
@@ -107,6 +115,8 @@ class TrainConfig:
     """Horizon override (None: the task's 200 steps); small values keep smoke tests fast."""
     warmstart: WarmStartConfig = field(default_factory=WarmStartConfig)
     sac: SACConfig = field(default_factory=SACConfig)
+    pixels: PixelConfig = field(default_factory=PixelConfig)
+    """The pixel agent's images and encoder (with ``agent="pixels"``)."""
 
     def __post_init__(self):
         if self.out is None:
@@ -161,7 +171,8 @@ def _save(cfg: TrainConfig, agent: SACAgent, online: ReplayBuffer, logs: dict, g
     for name, rows in ((EPISODE_LOG, logs["episodes"]), (EVAL_LOG, logs["evals"])):
         if rows:
             with open(cfg.out / name, "w", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+                # every column of any row (rows logged before a column existed leave it empty)
+                writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for row in rows for k in row)), restval="")
                 writer.writeheader()
                 writer.writerows(rows)
     save_training_plots(cfg.out, logs["episodes"], logs["evals"], title=cfg.out.name)
@@ -173,20 +184,28 @@ def _eval_row(env, agent, online_episodes: int, episodes: int) -> dict:
 
 
 def train(cfg: TrainConfig) -> dict:
+    if cfg.agent == "pixels" and cfg.bc_warmstart:
+        raise ValueError("the pixel agent has no warm start (the demos' images are video, not read into the buffer); "
+                         "drop --bc-warmstart or use --agent state")
     checkpoint = cfg.out / CHECKPOINT
     state = load_checkpoint(checkpoint) if checkpoint.exists() else None
     changes = _resume_changes(cfg, state) if state is not None else {}
     cfg.out.mkdir(parents=True, exist_ok=True)
     horizon = {} if cfg.max_episode_steps is None else {"max_episode_steps": cfg.max_episode_steps}
-    env_kwargs = dict(variant=cfg.variant, num_distractors=cfg.num_distractors, **horizon)
+    pixels = cfg.agent == "pixels"
+    env_kwargs = dict(variant=cfg.variant, num_distractors=cfg.num_distractors, image_size=cfg.pixels.image_size,
+                      observation="pixels" if pixels else "matcher", **horizon)
     env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
     eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
-    sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed, "obs_dim": env.single_state_space.shape[0],
+    state_dim = env.single_state_space.shape[0]
+    sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed,
+                           "obs_dim": state_dim + (cfg.pixels.feature_dim if pixels else 0),
                            "e_thresh": env.unwrapped.E_THRESH,
                            "action_dim": env.unwrapped.single_action_space.shape[0],
                            **({"bc_weight": cfg.warmstart.td3_bc_weight} if cfg.bc_warmstart else {})})
+    agent_class = PixelSACAgent if pixels else SACAgent
     if state is not None:
-        agent = SACAgent.from_state_dict(state["agent"])
+        agent = agent_class.from_state_dict(state["agent"])
         online = ReplayBuffer.from_state_dict(state["online"])
         logs = state["logs"]
         if changes:
@@ -195,8 +214,9 @@ def train(cfg: TrainConfig) -> dict:
         generator = torch.Generator().manual_seed(cfg.seed)
         generator.set_state(state["generator"])
     else:
-        agent = SACAgent(sac_cfg)
-        online = ReplayBuffer(cfg.buffer_capacity, sac_cfg.obs_dim, sac_cfg.action_dim)
+        agent = PixelSACAgent(sac_cfg, cfg.pixels) if pixels else SACAgent(sac_cfg)
+        online = ReplayBuffer(cfg.buffer_capacity, state_dim, sac_cfg.action_dim,
+                              image_shape=env.observation_space["pixels"].shape[-3:] if pixels else None)
         logs = dict(episodes=[], evals=[], env_steps=0, warmstart={})
         generator = torch.Generator().manual_seed(cfg.seed)
     sampler = online
@@ -261,30 +281,35 @@ class _OnlineCollector:
         self.from_scratch = not cfg.bc_warmstart
         self.losses: dict[int, list[dict]] = {}
         self.started: dict[int, float] = {}
+        self.update_seconds: dict[int, float] = {}
 
     def _learning(self) -> bool:
         return not self.from_scratch or self.logs["env_steps"] >= self.cfg.learning_starts
 
     def reset(self, env_indices: list[int], seeds: list[int]) -> None:
         for seed in seeds:
-            self.losses[seed], self.started[seed] = [], time.perf_counter()
+            self.losses[seed], self.started[seed], self.update_seconds[seed] = [], time.perf_counter(), 0.0
 
     def __call__(self, obs: dict) -> torch.Tensor:
         if not self._learning():
             return torch.rand(self.num_envs, self.agent.cfg.action_dim, generator=self.generator) * 2 - 1
-        return torch.as_tensor(self.agent.act(obs["state"]), dtype=torch.float32)
+        return torch.as_tensor(self.agent.act_on(obs), dtype=torch.float32)
 
     def on_step(self, step: Step) -> None:
         i = slice(step.env_index, step.env_index + 1)
+        images = dict(pixels=step.obs["pixels"][i], next_pixels=step.next_obs["pixels"][i]) if "pixels" in step.obs else {}
         self.online.add_batch(step.obs["state"][i], step.action[i], torch.tensor([step.reward]),
-                              step.next_obs["state"][i], torch.tensor([float(step.terminated)]))
+                              step.next_obs["state"][i], torch.tensor([float(step.terminated)]), **images)
         self.logs["env_steps"] += 1
         if self._learning():
+            t0 = time.perf_counter()
             self.losses[step.episode.seed].append(self.agent.update(self.sampler))
+            self.update_seconds[step.episode.seed] += time.perf_counter() - t0
 
     def log_row(self, episode: Episode) -> dict:
         losses = self.losses.pop(episode.seed)
         seconds = time.perf_counter() - self.started.pop(episode.seed)
+        update_seconds = self.update_seconds.pop(episode.seed)
 
         def mean(key):
             values = [entry[key] for entry in losses if key in entry]
@@ -292,4 +317,5 @@ class _OnlineCollector:
         return dict(episode=episode.seed - TRAIN_SEED_OFFSET + 1, env_steps=self.logs["env_steps"],
                     **{"return": episode.episode_return}, length=episode.length, success=episode.success,
                     final_px_error=episode.final_px_error, alpha=self.agent.alpha, alpha_loss=mean("alpha_loss"),
-                    critic_loss=mean("critic_loss"), actor_loss=mean("actor_loss"), seconds=round(seconds, 2))
+                    critic_loss=mean("critic_loss"), actor_loss=mean("actor_loss"), seconds=round(seconds, 2),
+                    updates=len(losses), update_seconds=round(update_seconds, 3))
