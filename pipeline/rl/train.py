@@ -77,7 +77,7 @@ class WarmStartConfig:
 class TrainConfig:
     out: Path | None = None
     """Run directory: checkpoint.pt, agent.pt, agent_bc.pt, config.json, CSV logs, plots
-    (None: runs/<warm|scratch>_seed<seed>)."""
+    (None: runs/<warm|scratch|pixels>_seed<seed>)."""
     agent: Agent = "state"
     """``state``: SAC on the matcher state s(t); ``pixels``: end-to-end pixel SAC (DrQ-style conv
     encoder on the wrist and goal images plus a(t-1); ``matcher`` is then unused; cheaper with
@@ -120,7 +120,8 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.out is None:
-            self.out = Path("runs") / f"{'warm' if self.bc_warmstart else 'scratch'}_seed{self.seed}"
+            kind = "warm" if self.bc_warmstart else "pixels" if self.agent == "pixels" else "scratch"
+            self.out = Path("runs") / f"{kind}_seed{self.seed}"
         if self.matcher is None:
             self.matcher = default_matcher(self.variant)
 
