@@ -167,3 +167,19 @@ def test_tiny_pixel_run_checkpoints_and_resumes(tmp_path):
     assert agent.counters["updates"] == 16 - 4 + 1
     with pytest.raises(ValueError, match="no warm start"):
         train(TrainConfig(out=tmp_path / "warm", agent="pixels", bc_warmstart=True))
+
+
+def test_pixel_observation_through_worker_processes():
+    """``num_envs > 1`` on the CPU: each worker runs the one-scene pixel env; same pixels as alone."""
+    from pipeline.servo_env import make_servo_env
+
+    vec, single = make_servo_env(observation="pixels", num_envs=2), make_servo_env(observation="pixels")
+    try:
+        obs, _ = vec.reset(seed=[5, 6])
+        assert obs["pixels"].shape == (2, 6, 64, 64) and obs["pixels"].dtype == torch.uint8
+        assert vec.single_state_space.shape == (2,)
+        alone, _ = single.reset(seed=6)
+        assert torch.equal(obs["pixels"][1:], alone["pixels"])
+    finally:
+        vec.close()
+        single.close()
