@@ -1,8 +1,8 @@
 """Fixed-capacity replay buffers of transitions, and RLPD-style demo/online mixing.
 
 A transition is (obs, action, reward, next_obs, terminated), plus (pixels, next_pixels) in a buffer
-made with ``image_shape`` (uint8 images, e.g. the pixel agent's (6, 64, 64); ``pipeline.rl.drq``). ``terminated`` is 1 only when the
-episode really ended (success or failure): the TD target then does not bootstrap. A time-limit
+made with ``image_shape`` (uint8 images, e.g. the pixel agent's (6, 64, 64); ``pipeline.rl.drq``).
+``terminated`` is 1 only when the episode really ended (success or failure): the TD target then does not bootstrap. A time-limit
 truncation is stored with ``terminated = 0`` and the real final observation as ``next_obs``.
 Storage is CPU torch tensors; sampling is uniform with replacement from a caller's
 ``torch.Generator``, so runs are reproducible.
@@ -74,8 +74,8 @@ class ReplayBuffer:
             images = [torch.as_tensor(v, device="cpu") for v in (pixels, next_pixels)]
             for image in images:
                 if image.dtype != torch.uint8 or tuple(image.shape[1:]) != self.image_shape:
-                    raise ValueError(f"add_batch: images must be uint8 of shape (N, {', '.join(map(str, self.image_shape))}), "
-                                     f"got {image.dtype} {tuple(image.shape)}")
+                    raise ValueError(f"add_batch: images must be uint8 of shape (N, "
+                                     f"{', '.join(map(str, self.image_shape))}), got {image.dtype} {tuple(image.shape)}")
             values += images
         n = len(values[0])
         if any(len(v) != n for v in values):
@@ -100,7 +100,8 @@ class ReplayBuffer:
     def state_dict(self) -> dict:
         """The filled part of the buffer plus its write position (for ``--resume``)."""
         return {"capacity": self.capacity, "is_demo": self.is_demo, "cursor": self.cursor, "size": self.size,
-                "image_shape": self.image_shape, **{name: getattr(self, name)[:self.size].clone() for name in self.fields}}
+                "image_shape": self.image_shape,
+                **{name: getattr(self, name)[:self.size].clone() for name in self.fields}}
 
     @classmethod
     def from_state_dict(cls, state: dict) -> "ReplayBuffer":

@@ -104,6 +104,9 @@ class PixelSACAgent(SACAgent):
         if cfg.reward != "paper":
             raise ValueError(f"reward {cfg.reward!r} reads the matcher error from the state, which the pixel agent "
                              "does not have; use reward 'paper'")
+        if cfg.goal_rest_weight > 0:
+            raise ValueError("the goal-rest term sets the state's error entries to 0, and the pixel agent's state has "
+                             "none; use goal_rest_weight 0")
         if cfg.obs_dim <= pixels.feature_dim:
             raise ValueError(f"obs_dim ({cfg.obs_dim}) must be feature_dim ({pixels.feature_dim}) + the state size")
         super().__init__(cfg)

@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from pipeline.evaluation import EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate
 from pipeline.perception import MatcherName
+from pipeline.perception.servo_state import state_layout
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
 from pipeline.rl.drq import PixelConfig, PixelSACAgent
 from pipeline.rl.sac import SACAgent, SACConfig
@@ -71,6 +72,11 @@ class WarmStartConfig:
     Without it the BC actor was wrecked within one online episode (docs/design.md)."""
     demo_fraction: float = 0.5
     """Share of demo transitions in every fine-tuning batch (RLPD: 0.5)."""
+    goal_rest_weight: float = 10.0
+    """Weight of the goal-rest term of the fine-tuning actor loss (becomes
+    ``SACConfig.goal_rest_weight``; 0: off): the actor must command no motion at the goal at rest.
+    Eq. 4 pays nothing below the threshold, and without the term fine-tuning let the servo's final
+    error grow 2-3x over BC's (docs/design.md, "Fine-tuning precision")."""
 
 
 @dataclass
@@ -127,12 +133,15 @@ class TrainConfig:
 
 
 def run_settings(cfg: TrainConfig) -> dict:
-    """``cfg`` as a flat JSON-like dict (``sac.*`` nested fields, paths absolute), without ``out``."""
+    """``cfg`` as a flat JSON-like dict (``sac.*`` and ``warmstart.*`` nested fields, paths absolute),
+    without ``out``."""
     flat = json.loads(json.dumps(asdict(cfg), default=str))
     flat.pop("out")
     if cfg.demos is not None:
         flat["demos"] = str(Path(cfg.demos).resolve())
-    return {**{k: v for k, v in flat.items() if k != "sac"}, **{f"sac.{k}": v for k, v in flat["sac"].items()}}
+    nested = ("sac", "warmstart")
+    return {**{k: v for k, v in flat.items() if k not in nested},
+            **{f"{group}.{k}": v for group in nested for k, v in flat[group].items()}}
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -198,12 +207,14 @@ def train(cfg: TrainConfig) -> dict:
                       observation="pixels" if pixels else "matcher", **horizon)
     env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
     eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
-    state_dim = env.single_state_space.shape[0]
+    state_dim, action_dim = env.single_state_space.shape[0], env.unwrapped.single_action_space.shape[0]
+    error_dims, previous_action_dims = state_layout(action_dim)  # matcher state (pixels: no goal-rest term)
     sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed,
                            "obs_dim": state_dim + (cfg.pixels.feature_dim if pixels else 0),
-                           "e_thresh": env.unwrapped.E_THRESH,
-                           "action_dim": env.unwrapped.single_action_space.shape[0],
-                           **({"bc_weight": cfg.warmstart.td3_bc_weight} if cfg.bc_warmstart else {})})
+                           "e_thresh": env.unwrapped.E_THRESH, "action_dim": action_dim,
+                           "error_dims": error_dims, "previous_action_dims": previous_action_dims,
+                           **({"bc_weight": cfg.warmstart.td3_bc_weight,
+                               "goal_rest_weight": cfg.warmstart.goal_rest_weight} if cfg.bc_warmstart else {})})
     agent_class = PixelSACAgent if pixels else SACAgent
     if state is not None:
         agent = agent_class.from_state_dict(state["agent"])
@@ -298,7 +309,8 @@ class _OnlineCollector:
 
     def on_step(self, step: Step) -> None:
         i = slice(step.env_index, step.env_index + 1)
-        images = dict(pixels=step.obs["pixels"][i], next_pixels=step.next_obs["pixels"][i]) if "pixels" in step.obs else {}
+        images = ({} if "pixels" not in step.obs
+                  else dict(pixels=step.obs["pixels"][i], next_pixels=step.next_obs["pixels"][i]))
         self.online.add_batch(step.obs["state"][i], step.action[i], torch.tensor([step.reward]),
                               step.next_obs["state"][i], torch.tensor([float(step.terminated)]), **images)
         self.logs["env_steps"] += 1
