@@ -183,3 +183,19 @@ def test_pixel_observation_through_worker_processes():
     finally:
         vec.close()
         single.close()
+
+
+def test_ablation_summaries_first_80pct_and_the_interval_over_seeds_and_episodes():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from ablate_perception import bootstrap_ci, first_at_least
+
+    assert first_at_least([0, 10, 20, 30], [0.1, 0.75, 0.8, 0.95]) == 20
+    assert first_at_least([0, 10], [0.1, 0.79]) is None
+    assert bootstrap_ci([1.0, 1.0], [50, 50]) == [1.0, 1.0]
+    lo, hi = bootstrap_ci([0.5], [20])  # one seed: the episodes' binomial spread
+    assert 0.2 <= lo < 0.5 < hi <= 0.8
+    lo_seeds, hi_seeds = bootstrap_ci([0.2, 0.8], [1000, 1000])  # seeds disagree: the interval spans them
+    assert lo_seeds < 0.3 and hi_seeds > 0.7
