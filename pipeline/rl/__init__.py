@@ -4,6 +4,8 @@
   warm start, checkpoints, ``act``).
 - ``buffer``: ``ReplayBuffer`` (fixed capacity) and ``MixedSampler`` (demo + online per batch).
 - ``demos``: ``demo_buffer`` builds the demo buffer from a LeRobot v3 dataset.
+- ``drq``: ``PixelSACAgent``, the end-to-end pixel baseline (DrQ-style conv encoder trained through
+  the critic, random shift) on the wrist and goal images plus a(t-1), for the perception ablation.
 - ``train``: the training loop of ``scripts/train_sac.py`` (``TrainConfig``, ``WarmStartConfig``), on
   ``pipeline.rollout.run_episodes`` like collection and evaluation.
 
