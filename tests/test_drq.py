@@ -14,12 +14,7 @@ from pipeline.rl.sac import SACConfig
 SMALL = dict(hidden_dim=32, batch_size=16, utd_ratio=1, actor_warmup_updates=0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def pixel_buffer(n: int, size: int, seed: int = 0) -> ReplayBuffer:

@@ -11,13 +11,7 @@ from pipeline.rl.sac import SACAgent, SACConfig
 SMALL = dict(hidden_dim=64, batch_size=128, actor_warmup_updates=0, bc_weight=0.0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny MLPs run fastest single-threaded (and the test machines are shared)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def random_buffer(n: int, seed: int = 0, is_demo: bool = False, fill: float | None = None) -> ReplayBuffer:
