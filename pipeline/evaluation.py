@@ -3,7 +3,10 @@
 Controllers (``make_controller``):
 - ``checkpoint``: a trained SAC agent, deterministic (mean) action on s(t);
 - ``expert``: the privileged mink expert (reads the true goal pose);
-- ``ibvs``: the classic proportional IBVS law on the matcher's error, a = clip(k e, -1, 1);
+- ``ibvs``: the classic proportional IBVS law on the matcher's error, a = clip(k e, -1, 1) (the
+  nominal interaction matrix; on the uncalibrated variants it acts in the flange frame);
+- ``broyden``: uncalibrated IBVS, the image Jacobian probed and then estimated online with Broyden
+  updates from the same matcher error (``pipeline.broyden``);
 - ``random``: uniform random actions.
 
 Held-out seeds start at ``EVAL_SEED_OFFSET`` so they never overlap demo (0, 1, ...) or training
@@ -21,7 +24,7 @@ from pipeline.rollout import Episode, Policy, proportional_policy, run_episodes,
 
 EVAL_SEED_OFFSET = 1_000_000
 TRAIN_SEED_OFFSET = 500_000
-CONTROLLERS = ("checkpoint", "expert", "ibvs", "random")
+CONTROLLERS = ("checkpoint", "expert", "ibvs", "broyden", "random")
 
 
 def agent_policy(agent) -> Policy:
@@ -43,7 +46,10 @@ def make_controller(name: str, env, checkpoint: Path | None = None, ibvs_gain: f
         expert = MinkExpert.from_env(env)
         return lambda obs: torch.as_tensor(expert(obs))
     if name == "ibvs":
-        return proportional_policy(ibvs_gain, error_key="matcher")
+        return proportional_policy(ibvs_gain, error_key="matcher", action_dim=env.unwrapped.single_action_space.shape[0])
+    if name == "broyden":
+        from pipeline.broyden import BroydenIBVS
+        return BroydenIBVS(env.unwrapped.num_envs, env.unwrapped.single_action_space.shape[0])
     if name == "random":
         generator = torch.Generator().manual_seed(seed)
         dim = env.unwrapped.single_action_space.shape[0]
@@ -124,4 +130,55 @@ def final_error_table(comparison: dict[str, dict], reference: str) -> str:
     closer = ["-" if comparison[n]["closer_than_reference"] is None else f"{comparison[n]['closer_than_reference']:.0%}"
               for n in names]
     lines.append(f"| episodes ending closer than {reference} | " + " | ".join(closer) + " |")
+    return "\n".join(lines) + "\n"
+
+
+PSI_BIN_DEG = 30.0
+
+
+def by_psi(episodes: list[Episode], bin_deg: float = PSI_BIN_DEG) -> list[dict]:
+    """Episodes of an uncalibrated variant binned by |psi| (``Episode.camera_mount``; bins of
+    ``bin_deg`` from 0 to 180): per bin its range, the episode count, the success rate with a 95 %
+    Wilson interval, the median final pixel error and the median steps to threshold (None if no
+    episode of the bin reached it)."""
+    if any(e.camera_mount is None for e in episodes):
+        raise ValueError("by_psi needs episodes of an uncalibrated variant (Episode.camera_mount is None); "
+                         "evaluate with variant 'uncalibrated' or 'hard'")
+    psi = np.abs(np.array([e.camera_mount[0] for e in episodes]))
+    edges = np.arange(0.0, 180.0 + bin_deg / 2, bin_deg)
+    rows = []
+    for low, high in zip(edges[:-1], edges[1:]):
+        members = [e for e, p in zip(episodes, psi) if low <= p < high or (high >= 180.0 and p == 180.0)]
+        summary = summarize(members)
+        rows.append(dict(psi_low=float(low), psi_high=float(high), episodes=len(members),
+                         success_rate=summary["success_rate"],
+                         success_interval=wilson_interval(sum(e.success for e in members), len(members)),
+                         median_final_px_error=summary["median_final_px_error"],
+                         median_steps_to_threshold=summary["median_steps_to_threshold"]))
+    return rows
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float] | None:
+    """95 % Wilson score interval of a success rate (None for n = 0)."""
+    if n == 0:
+        return None
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(centre - half), float(centre + half)
+
+
+def by_psi_table(rows_by_controller: dict[str, list[dict]]) -> str:
+    """``by_psi`` rows of several controllers as one markdown table (a row per controller and bin)."""
+    lines = ["| controller | abs(psi) (deg) | episodes | success (95 % CI) | median final error (px) | "
+             "median steps to threshold |", "|---|---|---|---|---|---|"]
+    for name, rows in rows_by_controller.items():
+        for r in rows:
+            if not r["episodes"]:
+                lines.append(f"| {name} | {r['psi_low']:.0f}-{r['psi_high']:.0f} | 0 | - | - | - |")
+                continue
+            lo, hi = r["success_interval"]
+            steps = "-" if r["median_steps_to_threshold"] is None else f"{r['median_steps_to_threshold']:.1f}"
+            lines.append(f"| {name} | {r['psi_low']:.0f}-{r['psi_high']:.0f} | {r['episodes']} | "
+                         f"{r['success_rate']:.2f} ({lo:.2f}-{hi:.2f}) | {r['median_final_px_error']:.2f} | {steps} |")
     return "\n".join(lines) + "\n"

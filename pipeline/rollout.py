@@ -50,6 +50,9 @@ class Episode:
     template: np.ndarray | None = None
     final_obs: dict | None = None
     """With ``keep_final_obs``: this env's last observation (leading dim 1, copied)."""
+    camera_mount: np.ndarray | None = None
+    """Uncalibrated variants: the episode's (psi deg, tilt deg, tilt azimuth deg, focal factor) from
+    ``obs["extra"]["camera_mount"]`` at reset; None otherwise."""
 
     def metrics(self) -> dict:
         return dict(seed=self.seed, success=self.success, final_px_error=self.final_px_error,
@@ -121,6 +124,8 @@ def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[S
             obs = reset_obs
         for i, seed in zip(indices, starting):
             episode = running[i] = Episode(seed=seed)
+            if "camera_mount" in obs["extra"]:
+                episode.camera_mount = obs["extra"]["camera_mount"][i].cpu().numpy()
             recording.discard(i)
             if record is True or (record and seed in record):
                 recording.add(i)
@@ -179,12 +184,17 @@ def summarize(episodes: list[Episode]) -> dict:
     )
 
 
-def proportional_policy(gain: float = 10.0, error_key: str = "true") -> Policy:
+def proportional_policy(gain: float = 10.0, error_key: str = "true", action_dim: int = 2) -> Policy:
     """Classic IBVS proportional law a = clip(gain * e, -1, 1) on the true error (``"true"``) or on
-    the matcher error e = state[:, :2] (``"matcher"``). With the camera looking straight down,
-    the interaction matrix for an image-plane translation is a positive multiple of the identity,
-    so the law needs no Jacobian; ``gain`` 10 removes ~30% of the error per step below saturation."""
+    the matcher error e = the first two entries of s(t) (``"matcher"``; s(t) is the last per-step
+    block of a history-stacked state with ``action_dim`` action axes). With the camera looking
+    straight down, the nominal interaction matrix for an image-plane translation is a positive
+    multiple of the identity, so the law needs no Jacobian; ``gain`` 10 removes ~30% of the error per
+    step below saturation. With an uncalibrated mount it is the same law, acting in the flange frame."""
+    from pipeline.perception.servo_state import current_step_state
+
     def policy(obs: dict) -> torch.Tensor:
-        error = obs["extra"]["true_error"] if error_key == "true" else obs["state"][:, :2]
+        error = (obs["extra"]["true_error"] if error_key == "true"
+                 else current_step_state(obs["state"], action_dim)[:, :2])
         return torch.clamp(gain * error, -1.0, 1.0)
     return policy

@@ -40,7 +40,7 @@ def default_matcher(variant: str = "default", control_mode: str | None = None) -
 
 def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_envs: int = 1,
                    sim_backend: str = "physx_cpu", num_distractors: int = 4, reward_source: str = "true",
-                   obs_mode: str = "rgb", matcher_device: str | None = None, **task_kwargs):
+                   obs_mode: str = "rgb", matcher_device: str | None = None, history: int = 0, **task_kwargs):
     """The servo task with the matcher state (see the module docstring).
 
     Args:
@@ -51,6 +51,7 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
         num_distractors, obs_mode, **task_kwargs: passed to the task (``gym.make``).
         reward_source: ``"true"`` (task reward) or ``"matcher"`` (Eq. 4 on the matcher's error).
         matcher_device: torch device of the deep matcher (default: ``cuda`` on the GPU backend).
+        history: past per-step states stacked into ``obs["state"]`` (``ServoStateWrapper``; 0: s(t) alone).
     """
     if variant not in CONTROL_MODES:
         raise ValueError(f"unknown variant {variant!r}; choose from {tuple(CONTROL_MODES)}")
@@ -60,19 +61,20 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
         raise ValueError(f"sim_backend must be one of {SIM_BACKENDS}, got {sim_backend!r}")
     matcher = matcher or default_matcher(variant, task_kwargs.get("control_mode"))
     kwargs = dict(matcher=matcher, variant=variant, num_distractors=num_distractors, reward_source=reward_source,
-                  obs_mode=obs_mode, **task_kwargs)
+                  obs_mode=obs_mode, history=history, **task_kwargs)
     if sim_backend == "physx_cpu" and num_envs > 1:
         return CPUProcessVectorEnv(num_envs, **kwargs)
     device = matcher_device or ("cuda" if sim_backend == "physx_cuda" else None)
     return _wrapped_task(num_envs=num_envs, sim_backend=sim_backend, matcher_device=device, **kwargs)
 
 
-def _wrapped_task(matcher: str, reward_source: str, matcher_device: str | None = None, **task_kwargs):
+def _wrapped_task(matcher: str, reward_source: str, matcher_device: str | None = None, history: int = 0,
+                  **task_kwargs):
     from pipeline.perception import make_matcher
 
     env = gym.make(tasks.ENV_ID, **task_kwargs)
     deep = {"device": matcher_device} if matcher_device and matcher.startswith(("cnn_", "hncc_")) else {}
-    return ServoStateWrapper(env, matcher=make_matcher(matcher, **deep), reward_source=reward_source)
+    return ServoStateWrapper(env, matcher=make_matcher(matcher, **deep), reward_source=reward_source, history=history)
 
 
 class _UnbatchedServoEnv(CPUGymWrapper):

@@ -97,3 +97,33 @@ def save_training_plots(out: Path, episodes: list[dict], evals: list[dict], titl
                lambda ax: (ax.plot([e["online_episodes"] for e in evals], [e["success_rate"] for e in evals], "o-"),
                            ax.set_ylim(-0.02, 1.02)))
     return paths
+
+
+def save_psi_plot(path: Path, rows_by_controller: dict[str, list[dict]], title: str = "") -> Path:
+    """Success rate (with its 95 % interval) and median steps to threshold against |psi| (deg), one
+    line per controller, from ``pipeline.evaluation.by_psi`` rows."""
+    fig, (ax_success, ax_steps) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for name, rows in rows_by_controller.items():
+        rows = [r for r in rows if r["episodes"]]
+        centre = [(r["psi_low"] + r["psi_high"]) / 2 for r in rows]
+        rate = np.array([r["success_rate"] for r in rows])
+        low = rate - np.array([r["success_interval"][0] for r in rows])
+        high = np.array([r["success_interval"][1] for r in rows]) - rate
+        line = ax_success.errorbar(centre, rate, yerr=[low, high], marker="o", capsize=3, label=name)
+        steps = [np.nan if r["median_steps_to_threshold"] is None else r["median_steps_to_threshold"] for r in rows]
+        ax_steps.plot(centre, steps, marker="o", color=line[0].get_color(), label=name)
+    ax_success.set_ylim(-0.03, 1.03)
+    ax_success.set_ylabel("success rate (95 % Wilson interval)")
+    ax_steps.set_ylabel("median steps to threshold")
+    for ax in (ax_success, ax_steps):
+        ax.set_xlabel("|psi| (deg), 30 deg bins")
+        ax.set_xlim(0, 180)
+        ax.set_xticks(np.arange(0, 181, 30))
+        ax.grid(alpha=0.3)
+    ax_success.legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)

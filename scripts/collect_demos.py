@@ -29,7 +29,7 @@ import torch  # noqa: E402
 import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from pipeline.data import DemoWriter, check_dataset  # noqa: E402
+from pipeline.data import DemoWriter, check_dataset, default_state_names  # noqa: E402
 from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
 from pipeline.distributed import WorkerDied, with_ray_default  # noqa: E402
 
@@ -79,7 +79,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1 if args.num_envs > 1 else 2)  # workers have one thread each
     try:
         writer = DemoWriter(args.root, args.repo_id, num_axes=config.num_axes,
-                            resume=args.resume, overwrite=args.overwrite, settings=config.data_settings(),
+                            state_names=default_state_names(config.num_axes, config.history), resume=args.resume, overwrite=args.overwrite, settings=config.data_settings(),
                             run_info=dict(args=json.loads(json.dumps(asdict(args), default=str))))
     except (OSError, ValueError) as error:  # exists / not a directory / schema / settings / damaged
         sys.exit(f"collect_demos: {error}")

@@ -3,6 +3,7 @@
     python scripts/evaluate.py --checkpoint runs/warm_seed0/agent.pt                 # + expert, ibvs, random
     python scripts/evaluate.py --checkpoint bc=runs/warm_seed0/agent_bc.pt warm=runs/warm_seed0/agent.pt
     python scripts/evaluate.py --controllers expert ibvs --episodes 50 --out reports/eval
+    python scripts/evaluate.py --variant uncalibrated --controllers expert ibvs broyden --by-psi
 
 For each controller: success rate, median final pixel error, median steps to threshold, mean
 return; then the final pixel errors side by side (median, quartiles, and the share of episodes
@@ -10,7 +11,9 @@ that ended closer to the goal than --reference did on the same seed; default ref
 checkpoint, e.g. BC beside BC + SAC). Writes results.json, final_error.json, results.md (both
 tables) and a servoing strip per controller (first episode, the matcher's peak marked) to --out;
 prints one JSON line per controller, one with the final-error comparison, the last line being all
-summaries together.
+summaries together. With ``--by-psi`` (uncalibrated variants) the episodes are also binned by the
+camera mount's |psi| (30 deg bins): by_psi.json, by_psi.md and by_psi.png (success rate and median
+steps to threshold against |psi|), and the JSON line before the last holds the bins.
 """
 
 import json
@@ -25,14 +28,15 @@ import _runtime_env  # noqa: F401,E402  (before torch)
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, controller_factory, evaluate,  # noqa: E402
-                                 evaluate_on_ray, final_error_comparison, final_error_table, make_controller,
-                                 markdown_table)
+from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_table, controller_factory,  # noqa: E402
+                                 evaluate, evaluate_on_ray, final_error_comparison, final_error_table,
+                                 make_controller, markdown_table)
 from pipeline.perception import MatcherName  # noqa: E402
 from pipeline.distributed import with_ray_default  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
-from pipeline.viz import pick_frames, save_servo_strip  # noqa: E402
+from pipeline.viz import pick_frames, save_psi_plot, save_servo_strip  # noqa: E402
 from tasks import Variant  # noqa: E402
+from tasks.visual_servo import UNCALIBRATED_VARIANTS  # noqa: E402
 from tasks.ur5e import WRIST_CAMERA_SIZE  # noqa: E402
 
 
@@ -51,6 +55,10 @@ class EvalArgs:
     """Matcher producing the state s(t) (None: the variant's default, see train_sac.py --help)."""
     variant: Variant = "default"
     """Task variant."""
+    history: int = 0
+    """Past per-step states stacked into the policy state (must match the checkpoint's training)."""
+    by_psi: bool = False
+    """Also bin the episodes by the camera mount's |psi| (variants uncalibrated and hard)."""
     num_envs: int = 1
     """Parallel envs (CPU: worker processes), or Ray workers with --ray; results do not depend on it."""
     ray: str | None = None
@@ -84,6 +92,9 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
         sys.exit("evaluate: controller 'checkpoint' needs --checkpoint PATH")
     if args.episodes < 1 or args.num_envs < 1:
         sys.exit("evaluate: --episodes and --num-envs must be >= 1")
+    if args.by_psi and args.variant not in UNCALIBRATED_VARIANTS:
+        sys.exit(f"evaluate: --by-psi needs a variant with a drawn camera mount {UNCALIBRATED_VARIANTS}, "
+                 f"not {args.variant!r}")
     labels = (list(checkpoints) if "checkpoint" in controllers else []) + [c for c in controllers if c != "checkpoint"]
     if args.reference is None:
         args.reference = labels[0]
@@ -97,7 +108,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
-    make_env = partial(make_servo_env, args.matcher, variant=args.variant)
+    make_env = partial(make_servo_env, args.matcher, variant=args.variant, history=args.history)
     if args.ray is not None:
         from pipeline.distributed import connect
 
@@ -135,6 +146,13 @@ def main(argv=None) -> dict:
     (args.out / "final_error.json").write_text(json.dumps(dict(reference=args.reference, **comparison), indent=2))
     (args.out / "results.md").write_text(markdown_table(results) + "\n" + final_error_table(comparison, args.reference))
     print(json.dumps({"final_px_error": comparison, "reference": args.reference}))
+    if args.by_psi:
+        bins = {name: by_psi(episodes) for name, episodes in episodes_by_name.items()}
+        (args.out / "by_psi.json").write_text(json.dumps(bins, indent=2))
+        (args.out / "by_psi.md").write_text(by_psi_table(bins))
+        save_psi_plot(args.out / "by_psi.png", bins, title=f"{args.variant}, {args.episodes} held-out episodes "
+                      f"from seed {args.seed_offset}")
+        print(json.dumps({"by_psi": bins}))
     print(json.dumps(results))
     return results
 

@@ -25,7 +25,7 @@ from tqdm import tqdm  # noqa: E402
 
 import tasks  # noqa: E402
 from tasks.realistic_scene import REALISTIC_KINDS  # noqa: E402
-from tasks.visual_servo import OBJECT_KINDS  # noqa: E402
+from tasks.visual_servo import OBJECT_KINDS, REALISTIC_SCENE_VARIANTS  # noqa: E402
 
 
 @dataclass
@@ -47,7 +47,8 @@ def main():
     if args.episodes < 1:
         parser.error("--episodes must be >= 1")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    kinds = REALISTIC_KINDS if args.variant == "realistic" else OBJECT_KINDS
+    realistic = args.variant in REALISTIC_SCENE_VARIANTS
+    kinds = REALISTIC_KINDS if realistic else OBJECT_KINDS
 
     env = gym.make(tasks.ENV_ID, variant=args.variant, obs_mode="rgb+segmentation")
     fig, axes = plt.subplots(args.episodes, 4, figsize=(12, 3.1 * args.episodes), squeeze=False)
@@ -60,11 +61,14 @@ def main():
         marked[mask] = (0.5 * marked[mask] + [0, 127, 0]).astype(np.uint8)
         u, v = extra["target_pixel"][0].numpy()
         names = ", ".join(kinds[k] for k in extra["object_kinds"][0].tolist())
-        if args.variant == "realistic":
+        if realistic:
             detail = (f"start {float(extra['start_height'][0]):.3f} m, "
                       f"occluder cover {float(extra['occluder_cover'][0]):.2f}")
         else:
             detail = "start 0.300 m"
+        if "camera_mount" in extra:
+            psi, tilt, _, focal = extra["camera_mount"][0].tolist()
+            detail += f", psi {psi:.0f} deg, tilt {tilt:.1f} deg, focal x{focal:.2f}"
         panels = [(extra["goal_image"][0].numpy(), f"seed {seed}: goal image"), (extra["template"][0].numpy(), "template"),
                   (frame, detail), (marked, f"target first: {names}")]
         for ax, (image, title) in zip(axes[row], panels):

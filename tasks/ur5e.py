@@ -29,6 +29,9 @@ UR5E_A2, UR5E_A3 = -0.425, -0.3922
 WRIST_CAMERA_UID = "wrist"
 WRIST_CAMERA_SIZE = 256
 WRIST_CAMERA_FOV = np.deg2rad(60.0)
+OPTICAL_TO_CAMERA_LINK = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+"""Rotation of ``camera_link`` (SAPIEN camera axes: x forward, y left, z up) in ``camera_optical``
+(OpenCV axes), as the URDF's rpy (pi/2, -pi/2, 0); columns = camera_link's axes."""
 
 
 def camera_height_qpos(height: float) -> np.ndarray:
@@ -71,6 +74,13 @@ class UR5eWristCam(BaseAgent):
     MAX_SPEED = 0.05
     """Camera speed (m/s) for a unit action."""
 
+    def __init__(self, *args, **kwargs):
+        self.wrist_camera_mount = None
+        """(batched local pose on ``camera_link``, per-env fovy in rad) of the wrist camera, or None
+        (identity, WRIST_CAMERA_FOV); the task sets it before ManiSkill builds the sensors (uncalibrated
+        variants)."""
+        super().__init__(*args, **kwargs)
+
     @property
     def _controller_configs(self):
         def tool_velocity(num_axes: int) -> ToolVelocityControllerConfig:
@@ -89,7 +99,8 @@ class UR5eWristCam(BaseAgent):
 
     @property
     def _sensor_configs(self):
+        pose, fov = self.wrist_camera_mount or (sapien.Pose(), WRIST_CAMERA_FOV)
         return [CameraConfig(
-            uid=WRIST_CAMERA_UID, pose=sapien.Pose(), width=WRIST_CAMERA_SIZE, height=WRIST_CAMERA_SIZE,
-            fov=WRIST_CAMERA_FOV, near=0.01, far=3.0, mount=self.robot.links_map[CAMERA_MOUNT_LINK],
+            uid=WRIST_CAMERA_UID, pose=pose, width=WRIST_CAMERA_SIZE, height=WRIST_CAMERA_SIZE,
+            fov=fov, near=0.01, far=3.0, mount=self.robot.links_map[CAMERA_MOUNT_LINK],
         )]

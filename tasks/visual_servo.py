@@ -52,6 +52,27 @@ the episode then terminates (so "the last 10 steps of the episode" are the held 
 - Reward and success also require the camera height within HEIGHT_TOL (1 cm) of the goal height:
   ``within_threshold`` = ||e|| < E_THRESH and |camera z - goal z| < HEIGHT_TOL, and success = that
   held for SUCCESS_HOLD_STEPS steps. ``info["height_error"]`` is camera z - goal z (m, every variant).
+
+**Variant ``uncalibrated``** (``variant="uncalibrated"``; ``"hard"``: the same on the realistic scenes,
+3-axis action). The action is a velocity of the *nominal* camera frame ``camera_optical``, which is
+the tool flange's frame translated along the tool axis (same axes), i.e. a flange-frame velocity;
+the controller is unchanged. The camera really mounted there differs from that frame per episode:
+- rotated about its optical axis by psi ~ U(MOUNT_PSI_RANGE) (default +-180 deg): the true image
+  x axis points along (cos psi, sin psi, 0) of the nominal frame;
+- tilted by tau ~ U(0, MOUNT_TILT_MAX) (3 deg) about the axis (cos phi, sin phi, 0), phi ~ U(-180, 180) deg;
+  true optical frame = nominal frame @ R_tilt @ R_z(psi) (no translation);
+- with focal length k * f_nominal, k ~ U(FOCAL_FACTOR_RANGE) (0.8-1.25; the field of view shrinks
+  for k > 1), principal point at the image centre.
+None of these is in the policy's state; ``extra["camera_mount"]`` and ``env.camera_mount`` hold
+(psi deg, tau deg, phi deg, k) per env for evaluation. The true error, the out-of-view rule, the
+reward and success use the true camera. The template phase puts the target on the true optical
+axis (so it sits at the image centre of the goal image, and the goal camera pose is where the
+flange has to go). The target spawns within +-UNCALIBRATED_TARGET_HALF_RANGE (default scenes) or
++-HARD_TARGET_HALF_RANGE (realistic scenes) so it starts in view for every mount; distractors use
+the variant's usual range. The mount is drawn at reconfiguration (ManiSkill's cameras take their
+pose and field of view there), from its own random stream of the episode seed: on the CPU backend
+(``reconfiguration_freq=1``) every episode gets its own mount; on the GPU backend every parallel
+scene keeps the mount drawn at load time, as its objects.
 """
 
 from typing import Any, Literal
@@ -64,24 +85,29 @@ from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.envs.utils.randomization.batched_rng import BatchedRNG
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import common
-from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
+from mani_skill.utils.geometry.rotation_conversions import matrix_to_quaternion, quaternion_to_matrix
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Actor, Pose
 from mani_skill.utils.structs.types import SimConfig
 
 from tasks import realistic_scene as rs
 from tasks.textures import render_texture, texture_bank
-from tasks.ur5e import (CAMERA_OPTICAL_LINK, HOME_QPOS, WRIST_CAMERA_FOV, WRIST_CAMERA_SIZE, WRIST_CAMERA_UID,
-                        UR5eWristCam, camera_height_qpos)
+from tasks.ur5e import (CAMERA_OPTICAL_LINK, HOME_QPOS, OPTICAL_TO_CAMERA_LINK, WRIST_CAMERA_FOV, WRIST_CAMERA_SIZE,
+                        WRIST_CAMERA_UID, UR5eWristCam, camera_height_qpos)
 
-VARIANTS = ("default", "realistic")
+VARIANTS = ("default", "realistic", "uncalibrated", "hard")
 """Task conditions selectable with ``gym.make(ENV_ID, variant=...)`` (design.md "Task variants")."""
 Variant = Literal[VARIANTS]
 """A variant name, as a type (command lines list the choices)."""
 OBJECT_KINDS = ("box", "sphere", "cylinder", "capsule")
 TEMPLATE_SIZE = 32
-CONTROL_MODES = {"default": "pd_tool_vel", "realistic": "pd_tool_vel_z"}
+CONTROL_MODES = {"default": "pd_tool_vel", "realistic": "pd_tool_vel_z", "uncalibrated": "pd_tool_vel",
+                 "hard": "pd_tool_vel_z"}
 """The action space of each variant: (v_x, v_y), or (v_x, v_y, v_z) where the start height varies."""
+REALISTIC_SCENE_VARIANTS = ("realistic", "hard")
+"""Variants on the textured scenes with a drawn start height."""
+UNCALIBRATED_VARIANTS = ("uncalibrated", "hard")
+"""Variants whose camera mount and focal length are drawn per episode."""
 
 
 def wrist_rgb(obs: dict) -> torch.Tensor:
@@ -98,12 +124,25 @@ def camera_intrinsics(size: int = WRIST_CAMERA_SIZE, fov: float = WRIST_CAMERA_F
 def project_to_camera(points: torch.Tensor, camera_pose: Pose, intrinsics: torch.Tensor):
     """World points (N, 3) -> (pixels (N, 2), depth (N,) in metres along the optical axis).
 
-    ``camera_pose`` is the world pose of the ``camera_optical`` frame (OpenCV convention)."""
+    ``camera_pose`` is the world pose of the camera's optical frame (OpenCV convention);
+    ``intrinsics`` is one 3x3 pinhole matrix (pixels) or one per point (N, 3, 3)."""
     rotation = quaternion_to_matrix(camera_pose.q)  # camera -> world
     in_camera = torch.einsum("nji,nj->ni", rotation, points - camera_pose.p)
     depth = in_camera[:, 2]
-    uv = torch.einsum("ij,nj->ni", intrinsics, in_camera)[:, :2] / depth.clamp(min=1e-6)[:, None]
+    pinhole = "ij,nj->ni" if intrinsics.dim() == 2 else "nij,nj->ni"
+    uv = torch.einsum(pinhole, intrinsics, in_camera)[:, :2] / depth.clamp(min=1e-6)[:, None]
     return uv, depth
+
+
+def mount_rotation(psi: float, tilt: float, tilt_azimuth: float) -> np.ndarray:
+    """3x3 rotation (radians in) of the true optical frame in the nominal one: R_tilt @ R_z(psi),
+    R_tilt a rotation by ``tilt`` about (cos tilt_azimuth, sin tilt_azimuth, 0)."""
+    c, s = np.cos(psi), np.sin(psi)
+    spin = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    axis = np.array([np.cos(tilt_azimuth), np.sin(tilt_azimuth), 0.0])
+    cross = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    tilt_matrix = np.eye(3) + np.sin(tilt) * cross + (1 - np.cos(tilt)) * cross @ cross  # Rodrigues
+    return tilt_matrix @ spin
 
 
 def random_colours(rng: np.random.RandomState, n: int) -> np.ndarray:
@@ -160,31 +199,67 @@ class UR5eVisualServoEnv(BaseEnv):
     """Fraction of the target footprint's diameter that an occluding strip covers."""
     TABLE_TILE_RANGE = (0.45, 0.7)
     """Period (m) of the table texture."""
+    # ---- variants "uncalibrated" and "hard" (defaults of the constructor's mount arguments)
+    MOUNT_PSI_RANGE = (-180.0, 180.0)
+    """Camera rotation about its optical axis relative to the flange (deg)."""
+    MOUNT_TILT_MAX = 3.0
+    """Largest tilt of the optical axis off the tool axis (deg)."""
+    FOCAL_FACTOR_RANGE = (0.8, 1.25)
+    """True focal length over the nominal one."""
+    UNCALIBRATED_TARGET_HALF_RANGE = 0.075
+    """Target spawn half range (m), default scenes: in view at depth 0.284 m for k <= 1.25, any psi
+    and a 3 deg tilt (inscribed radius of the view 0.131 - 0.015 m >= 0.075 * sqrt(2) + 0.01 m)."""
+    HARD_TARGET_HALF_RANGE = 0.05
+    """The same on the realistic scenes from the lowest start (depth 0.19 m: 0.088 - 0.010 m)."""
 
     def __init__(self, *args, robot_uids="ur5e_wrist_cam", variant: str = "default", num_distractors: int = 4,
                  same_colour_prob: float = 0.0, num_clutter: int | None = None, reconfiguration_freq=None,
-                 num_envs: int = 1, obs_mode: str = "rgb", control_mode: str | None = None, **kwargs):
+                 num_envs: int = 1, obs_mode: str = "rgb", control_mode: str | None = None,
+                 mount_psi_range: tuple[float, float] | None = None, mount_tilt_max: float | None = None,
+                 focal_factor_range: tuple[float, float] | None = None, **kwargs):
+        """``mount_psi_range`` (deg), ``mount_tilt_max`` (deg), ``focal_factor_range``: the camera-mount
+        draws of the uncalibrated variants (None: MOUNT_PSI_RANGE, MOUNT_TILT_MAX, FOCAL_FACTOR_RANGE);
+        a degenerate range fixes the value (tests)."""
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
         if control_mode is None:
             control_mode = CONTROL_MODES[variant]
-        if variant == "realistic" and control_mode != "pd_tool_vel_z":
-            raise ValueError(f"variant 'realistic' draws the start height, so it needs the 3-axis action "
+        if variant in REALISTIC_SCENE_VARIANTS and control_mode != "pd_tool_vel_z":
+            raise ValueError(f"variant {variant!r} draws the start height, so it needs the 3-axis action "
                              f"control_mode='pd_tool_vel_z' (got {control_mode!r})")
+        self.realistic_scene = variant in REALISTIC_SCENE_VARIANTS
+        self.uncalibrated = variant in UNCALIBRATED_VARIANTS
+        mount = dict(mount_psi_range=mount_psi_range, mount_tilt_max=mount_tilt_max,
+                     focal_factor_range=focal_factor_range)
+        if not self.uncalibrated and any(v is not None for v in mount.values()):
+            raise ValueError(f"{', '.join(k for k, v in mount.items() if v is not None)} only apply to the variants "
+                             f"{UNCALIBRATED_VARIANTS} (got variant={variant!r})")
+        self.mount_psi_range = tuple(mount_psi_range if mount_psi_range is not None else self.MOUNT_PSI_RANGE)
+        self.mount_tilt_max = float(mount_tilt_max if mount_tilt_max is not None else self.MOUNT_TILT_MAX)
+        self.focal_factor_range = tuple(focal_factor_range if focal_factor_range is not None
+                                        else self.FOCAL_FACTOR_RANGE)
+        if not (self.mount_psi_range[0] <= self.mount_psi_range[1] and 0 <= self.mount_tilt_max
+                and 0 < self.focal_factor_range[0] <= self.focal_factor_range[1]):
+            raise ValueError(f"bad camera-mount ranges: psi {self.mount_psi_range} deg (low <= high), tilt max "
+                             f"{self.mount_tilt_max} deg (>= 0), focal factor {self.focal_factor_range} (0 < low <= high)")
         if num_distractors < 0:
             raise ValueError(f"num_distractors must be >= 0, got {num_distractors}")
         if not 0.0 <= same_colour_prob <= 1.0:
             raise ValueError(f"same_colour_prob must be in [0, 1], got {same_colour_prob}")
         if num_clutter is None:
-            num_clutter = self.NUM_CLUTTER if variant == "realistic" else 0
-        if num_clutter < 0 or (variant == "default" and num_clutter > 0):
-            raise ValueError(f"num_clutter must be >= 0 and is only available with variant='realistic' "
-                             f"(got {num_clutter} with variant={variant!r})")
+            num_clutter = self.NUM_CLUTTER if self.realistic_scene else 0
+        if num_clutter < 0 or (not self.realistic_scene and num_clutter > 0):
+            raise ValueError(f"num_clutter must be >= 0 and is only available with the variants "
+                             f"{REALISTIC_SCENE_VARIANTS} (got {num_clutter} with variant={variant!r})")
         self.variant = variant
         self.num_distractors = num_distractors
         self.same_colour_prob = same_colour_prob
         self.num_clutter = num_clutter
-        self._spawn_half_range = self.SPAWN_HALF_RANGE if variant == "default" else self.REALISTIC_SPAWN_HALF_RANGE
+        self._spawn_half_range = self.REALISTIC_SPAWN_HALF_RANGE if self.realistic_scene else self.SPAWN_HALF_RANGE
+        self._target_half_range = self._spawn_half_range
+        if self.uncalibrated:
+            self._target_half_range = (self.HARD_TARGET_HALF_RANGE if self.realistic_scene
+                                       else self.UNCALIBRATED_TARGET_HALF_RANGE)
         if reconfiguration_freq is None:
             reconfiguration_freq = 1 if num_envs == 1 else 0
         self._intrinsics_np = camera_intrinsics()
@@ -214,11 +289,37 @@ class UR5eVisualServoEnv(BaseEnv):
         # ManiSkill re-seeds the episode RNG after reconfiguration, so _initialize_episode would replay
         # the same numbers: draw the objects from a separate stream of the same episode seed.
         rng = BatchedRNG.from_rngs([np.random.RandomState([int(seed), 1]) for seed in self._episode_seed])
-        if self.variant == "default":
-            self._load_default_scene(rng)
-        else:
+        if self.realistic_scene:
             self._load_realistic_scene(rng)
+        else:
+            self._load_default_scene(rng)
         self._allocate_buffers()
+        if self.uncalibrated:
+            self._draw_camera_mount()
+
+    def _draw_camera_mount(self):
+        """Draw each env's camera mount (psi, tilt, tilt azimuth, focal factor) from its own stream of the
+        episode seed, and hand the wrist camera's pose on ``camera_link`` and its field of view to the agent,
+        whose sensor config ManiSkill reads after ``_load_scene``."""
+        draws = []
+        for seed in self._episode_seed:
+            r = np.random.RandomState([int(seed), 2])
+            draws.append([r.uniform(*self.mount_psi_range), r.uniform(0.0, self.mount_tilt_max), r.uniform(-180.0, 180.0),
+                          r.uniform(*self.focal_factor_range)])
+        draws = np.asarray(draws, dtype=np.float64)
+        rotations = np.stack([mount_rotation(*np.deg2rad(d[:3])) for d in draws])  # true optical in nominal optical
+        sapien_axes = OPTICAL_TO_CAMERA_LINK  # camera_link (SAPIEN camera axes) in camera_optical
+        local = np.einsum("ji,njk,kl->nil", sapien_axes, rotations, sapien_axes)  # camera in camera_link
+        focal = draws[:, 3] * camera_intrinsics()[0, 0]
+        self.camera_mount = common.to_tensor(draws, device=self.device).float()
+        self._mount_pose = Pose.create_from_pq(
+            torch.zeros(self.num_envs, 3), matrix_to_quaternion(torch.as_tensor(rotations)).float(), device=self.device)
+        intrinsics = np.tile(camera_intrinsics(), (self.num_envs, 1, 1))
+        intrinsics[:, 0, 0] = intrinsics[:, 1, 1] = focal
+        self._true_intrinsics = common.to_tensor(intrinsics, device=self.device).float()
+        self.agent.wrist_camera_mount = (
+            Pose.create_from_pq(torch.zeros(self.num_envs, 3), matrix_to_quaternion(torch.as_tensor(local)).float()),
+            [float(2 * np.arctan(WRIST_CAMERA_SIZE / 2 / f)) for f in focal])
 
     def _allocate_buffers(self):
         """Per-env state that _initialize_episode fills for the envs it resets (a reconfiguration
@@ -400,8 +501,11 @@ class UR5eVisualServoEnv(BaseEnv):
         quat = common.to_tensor(np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1),
                                 device=self.device).float()
 
-        # Template phase: the layout translated so that the target is under the optical centre.
-        shift = torch.as_tensor(home_xy, device=self.device).float() - xy_t[:, :1]
+        # Template phase: the layout translated so that the target is under the optical centre (on the
+        # true optical axis when the mount is uncalibrated).
+        aim_xy = self._optical_axis_xy(env_idx)[:, None] if self.uncalibrated else torch.as_tensor(
+            home_xy, device=self.device).float()
+        shift = aim_xy - xy_t[:, :1]
         self._place_objects(env_idx, xy_t + shift, quat)
         self._hide_clutter(env_idx)
         self._place_table(env_idx, shift[:, 0])
@@ -421,7 +525,7 @@ class UR5eVisualServoEnv(BaseEnv):
                            rng.uniform(*self.BRIGHTNESS_RANGE), rng.uniform(*self.DIFFUSE_RANGE)], -1)
         self._set_lighting(env_idx, params)
         self.light_params[env_idx] = common.to_tensor(params, device=self.device).float()
-        if self.variant == "realistic":
+        if self.realistic_scene:
             heights = rng.uniform(*self.START_HEIGHT_RANGE)
             self._set_robot(np.stack([camera_height_qpos(h) for h in heights]))
             self.start_height[env_idx] = common.to_tensor(heights, device=self.device).float()
@@ -434,10 +538,12 @@ class UR5eVisualServoEnv(BaseEnv):
         self._update_truth()
 
     def _sample_layout(self, rng: np.random.RandomState, n_obj: int) -> np.ndarray:
-        """(n_obj, 2) xy offsets (m) from the home ground point, pairwise >= MIN_SEPARATION apart."""
+        """(n_obj, 2) xy offsets (m) from the home ground point, pairwise >= MIN_SEPARATION apart; the
+        target (first) within +-_target_half_range, the others within +-_spawn_half_range."""
         placed = []
         while len(placed) < n_obj:
-            candidate = rng.uniform(-self._spawn_half_range, self._spawn_half_range, 2)
+            half = self._target_half_range if not placed else self._spawn_half_range
+            candidate = rng.uniform(-half, half, 2)
             if all(np.linalg.norm(candidate - p) >= self.MIN_SEPARATION for p in placed):
                 placed.append(candidate)
         return np.stack(placed)
@@ -462,7 +568,7 @@ class UR5eVisualServoEnv(BaseEnv):
         """Realistic scenes: translate the textured table by ``shift`` (len(env_idx), 2) m, so the
         template phase moves the whole scene rigidly (a textured table is not translation invariant);
         the default scenes' uniform table never moves."""
-        if self.variant == "default":
+        if not self.realistic_scene:
             return
         p = torch.tensor(self.TABLE_CENTRE, device=self.device).repeat(len(env_idx), 1)
         p[:, :2] += shift
@@ -535,6 +641,22 @@ class UR5eVisualServoEnv(BaseEnv):
         """World pose of the camera_optical frame (OpenCV convention), batched."""
         return self.agent.robot.links_map[CAMERA_OPTICAL_LINK].pose
 
+    def _true_camera(self) -> tuple[Pose, torch.Tensor]:
+        """World pose of the real camera's optical frame (OpenCV convention) and its (num_envs, 3, 3)
+        or 3x3 intrinsics: ``camera_optical`` and the nominal intrinsics unless the mount is uncalibrated."""
+        if not self.uncalibrated:
+            return self._camera_pose(), self.intrinsics
+        return self._camera_pose() * self._mount_pose, self._true_intrinsics
+
+    def _optical_axis_xy(self, env_idx: torch.Tensor) -> torch.Tensor:
+        """(len(env_idx), 2) xy (m) where the true optical axis meets the horizontal plane through the
+        reset envs' target centres (at rest)."""
+        camera, _ = self._true_camera()
+        axis = quaternion_to_matrix(camera.q[env_idx])[:, :, 2]
+        origin = camera.p[env_idx]
+        depth = (self._object_rest_z[env_idx, 0] - origin[:, 2]) / axis[:, 2]
+        return origin[:, :2] + depth[:, None] * axis[:, :2]
+
     def _home_ground_xy(self) -> np.ndarray:
         """xy (m) of the table point under the home camera's optical centre."""
         p = self._camera_pose().p[0].cpu().numpy()
@@ -548,7 +670,8 @@ class UR5eVisualServoEnv(BaseEnv):
     def _update_truth(self):
         """Project the target centre; update the out-of-view and in-threshold counters."""
         camera = self._camera_pose()
-        uv, depth = project_to_camera(self.target.pose.p, camera, self.intrinsics)
+        true_camera, intrinsics = self._true_camera()
+        uv, depth = project_to_camera(self.target.pose.p, true_camera, intrinsics)
         self._target_pixel = uv
         self._true_error = (uv - WRIST_CAMERA_SIZE / 2) / (WRIST_CAMERA_SIZE / 2)
         in_view = (depth > 0) & (uv >= 0).all(-1) & (uv < WRIST_CAMERA_SIZE).all(-1)
@@ -563,9 +686,9 @@ class UR5eVisualServoEnv(BaseEnv):
 
     def _within_threshold(self) -> torch.Tensor:
         """The per-step goal condition: ||e|| < E_THRESH, and in the realistic variant also
-        |camera z - goal z| < HEIGHT_TOL."""
+        |camera z - goal z| < HEIGHT_TOL (the realistic scenes)."""
         within = torch.linalg.norm(self._true_error, dim=-1) < self.E_THRESH
-        if self.variant == "realistic":
+        if self.realistic_scene:
             within &= self._height_error.abs() < self.HEIGHT_TOL
         return within
 
@@ -633,7 +756,9 @@ class UR5eVisualServoEnv(BaseEnv):
             object_kinds=self.object_kinds.clone(),
             object_colours=self.object_colours.clone(),
         )
-        if self.variant == "realistic":
+        if self.uncalibrated:
+            extra.update(camera_mount=self.camera_mount.clone())
+        if self.realistic_scene:
             extra.update(height_error=self._height_error.clone(), start_height=self.start_height.clone(),
                          occluder_cover=self.occluder_cover.clone(), object_textures=self.object_textures.clone())
         return extra

@@ -41,6 +41,9 @@ class CollectConfig:
     control_mode: Literal["pd_tool_vel", "pd_tool_vel_z"] | None = None
     """``pd_tool_vel`` (v_x, v_y) or ``pd_tool_vel_z`` (v_x, v_y, v_z); None: the variant's own
     (``tasks.visual_servo.CONTROL_MODES``)."""
+    history: int = 0
+    """Past per-step states stacked into ``observation.state`` (``ServoStateWrapper``; the schema's
+    state names say so, ``pipeline.data.schema.default_state_names``)."""
 
     @property
     def num_axes(self) -> int:
@@ -81,7 +84,8 @@ def make_dart_expert(env, noise: float) -> DartExpert:
 
 def make_demo_env(config: CollectConfig, num_envs: int = 1):
     return make_servo_env(config.matcher, variant=config.variant, num_envs=num_envs,
-                          num_distractors=config.num_distractors, control_mode=config.control_mode)
+                          num_distractors=config.num_distractors, control_mode=config.control_mode,
+                          history=config.history)
 
 
 def _keep_frame(policy: DartExpert):

@@ -38,10 +38,12 @@ def action_names(num_axes: int) -> list[str]:
     return list(ACTION_NAMES[:num_axes])
 
 
-def default_state_names(num_axes: int) -> list[str]:
+def default_state_names(num_axes: int, history: int = 0) -> list[str]:
     """s(t) = (e_x, e_y, gamma, a(t-1)): matched error, NCC peak score, previous action; with 3 axes
-    also the scale error e_s after gamma (``ServoStateWrapper``)."""
-    return ["e_x", "e_y", "gamma"] + ["e_s"] * (num_axes == 3) + [f"a_prev_{n[2:]}" for n in action_names(num_axes)]
+    also the scale error e_s after gamma (``ServoStateWrapper``). With ``history`` = k the state stacks
+    s(t-k), ..., s(t-1), s(t), oldest first; a past entry is named ``<name>@t-<j>``."""
+    step = ["e_x", "e_y", "gamma"] + ["e_s"] * (num_axes == 3) + [f"a_prev_{n[2:]}" for n in action_names(num_axes)]
+    return [f"{name}@t-{j}" for j in range(history, 0, -1) for name in step] + step
 
 
 def servo_features(num_axes: int = 2, state_names: list[str] | None = None,

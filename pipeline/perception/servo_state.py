@@ -23,6 +23,12 @@ error, after gamma: s(t) = (e_x, e_y, gamma, e_s, a(t-1)) with
 which needs a matcher that estimates scale (``estimates_scale``, e.g. ``hncc_mobilenet_v2``). The
 2-axis state is unchanged.
 
+**History** (``history=k``, default 0): ``obs["state"]`` stacks the last k+1 per-step states, oldest
+first, s(t-k), ..., s(t-1), s(t) (so the current one, with a(t-1) last, stays at the end); right after
+a reset the past slots hold copies of s(0). The pairs (change of e, a) it holds are what identifies
+how an action moves the image when the camera mount is unknown (variant ``uncalibrated``).
+``current_step_state`` takes s(t) back out.
+
 ``reward_source="true"`` keeps the task's reward (computed from the true projected target);
 ``"matcher"`` recomputes Eq. 4 from the matcher's error (-1 while ||e|| >= E_THRESH, else 0), as
 the paper literally states, keeping the task's rule that a failed episode's return is FAIL_RETURN.
@@ -40,13 +46,32 @@ SCALE_ACTION_DIM = 3
 REWARD_SOURCES = ("true", "matcher")
 
 
+def step_state_size(action_dim: int) -> int:
+    """Length of one per-step state s(t): e (2), gamma, e_s with a 3-axis action, a(t-1)."""
+    return 3 + (action_dim == SCALE_ACTION_DIM) + action_dim
+
+
+def current_step_state(state: torch.Tensor, action_dim: int) -> torch.Tensor:
+    """s(t) from a (possibly history-stacked) policy state (N, (k + 1) * step_state_size)."""
+    return state[:, -step_state_size(action_dim):]
+
+
+def feature_indices(action_dim: int) -> list[int]:
+    """Indices of the image features in s(t): (e_x, e_y), and e_s with a 3-axis action."""
+    return [0, 1, 3] if action_dim == SCALE_ACTION_DIM else [0, 1]
+
+
 class ServoStateWrapper(gym.Wrapper):
     """Adds the matcher-based policy state to the (batched, torch) ``UR5eVisualServo-v1`` obs."""
 
-    def __init__(self, env: gym.Env, matcher: TemplateMatcher | str = DEFAULT_MATCHER, reward_source: str = "true"):
+    def __init__(self, env: gym.Env, matcher: TemplateMatcher | str = DEFAULT_MATCHER, reward_source: str = "true",
+                 history: int = 0):
         super().__init__(env)
         if reward_source not in REWARD_SOURCES:
             raise ValueError(f"reward_source must be one of {REWARD_SOURCES}, got {reward_source!r}")
+        if history < 0:
+            raise ValueError(f"history must be >= 0 (past per-step states stacked into the state), got {history}")
+        self.history = history
         self.matcher = make_matcher(matcher) if isinstance(matcher, str) else matcher
         self.reward_source = reward_source
         task = env.unwrapped
@@ -59,9 +84,10 @@ class ServoStateWrapper(gym.Wrapper):
                              f"a matcher that estimates scale (e.g. 'hncc_mobilenet_v2'); {self.matcher.name!r} "
                              f"does not")
         low = np.array([-2.0, -2.0, -1.0] + [-1.0] * self.with_scale + [-1.0] * self.action_dim, dtype=np.float32)
+        low = np.tile(low, history + 1)
         self.single_state_space = gym.spaces.Box(low, -low, dtype=np.float32)
         """Bounds of one env's state: e in [-2, 2] (matched centre and s* both lie in the image), gamma,
-        e_s (a log scale ratio) and a in [-1, 1]."""
+        e_s (a log scale ratio) and a in [-1, 1], per stacked step."""
         self.observation_space = gym.spaces.Dict({
             **env.observation_space.spaces,
             "state": gym.spaces.Box(np.tile(low, (self.num_envs, 1)), np.tile(-low, (self.num_envs, 1)), dtype=np.float32),
@@ -76,6 +102,8 @@ class ServoStateWrapper(gym.Wrapper):
         self._error = torch.zeros(self.num_envs, 2, device=self.device)
         self._previous_action = torch.zeros(self.num_envs, self.action_dim, device=self.device)
         self._matcher_return = torch.zeros(self.num_envs, device=self.device)
+        self._recent = torch.zeros(self.num_envs, history + 1, len(low) // (history + 1), device=self.device)
+        """The last history + 1 per-step states, oldest first (used with ``history`` > 0)."""
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -91,7 +119,7 @@ class ServoStateWrapper(gym.Wrapper):
         self._error[reset] = 0
         self._previous_action[reset] = 0
         self._matcher_return[reset] = 0
-        return self._with_state(obs), info
+        return self._with_state(obs, reset), info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
@@ -107,7 +135,9 @@ class ServoStateWrapper(gym.Wrapper):
         match = self.matcher.match_with_scale if self.with_scale else self.matcher.match_batch
         return match(images, self._templates).to(self.device)
 
-    def _with_state(self, obs: dict) -> dict:
+    def _with_state(self, obs: dict, reset: torch.Tensor | None = None) -> dict:
+        """Adds ``state`` and ``matched_px``; ``reset`` (num_envs,) bool marks envs just reset, whose
+        history restarts from copies of s(0) (None: a step)."""
         match = self._match(obs["sensor_data"]["wrist"]["rgb"])
         error = (match[:, :2] - self.desired_feature) / HALF_IMAGE_PX
         found = torch.isfinite(error).all(-1)
@@ -118,7 +148,14 @@ class ServoStateWrapper(gym.Wrapper):
             self._log_scale_error = torch.where(found, match[:, 3].log() - self.desired_log_scale,
                                                 self._log_scale_error)
             parts.append(self._log_scale_error[:, None])
-        obs["state"] = torch.cat([*parts, self._previous_action], -1).float()
+        state = torch.cat([*parts, self._previous_action], -1).float()
+        if self.history:
+            if reset is None:
+                self._recent = torch.cat([self._recent[:, 1:], state[:, None]], 1)
+            else:  # envs that were not reset did not move: their history stays as it is
+                self._recent[reset] = state[reset, None].expand(-1, self.history + 1, -1)
+            state = self._recent.flatten(1)
+        obs["state"] = state
         obs["matched_px"] = match[:, :2]
         return obs
 

@@ -17,13 +17,18 @@ s(t+1)'s last ``action_dim`` entries, a(t-1) of the next frame, i.e. the action 
 behaviour cloning. Without noise the two are the same.
 """
 
+import json
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from pipeline.data.validate import RUNS_LOG
 from pipeline.rl.buffer import ReplayBuffer
+
+RECORDED_DEFAULTS = dict(variant="default", history=0)
+"""What a dataset whose run log predates a setting was recorded with."""
 
 COLUMNS = ("observation.state", "action", "next.reward", "next.done", "episode_index", "frame_index")
 Actions = Literal["executed", "recorded"]
@@ -47,6 +52,23 @@ def transitions_from_frames(state: np.ndarray, action: np.ndarray, reward: np.nd
     next_state[terminated] = state[terminated]
     return {"obs": state[keep], "action": action[keep], "reward": reward[keep], "next_obs": next_state[keep],
             "terminated": terminated[keep].astype(np.float32)}
+
+
+def check_demo_settings(root: str | Path, **expected) -> None:
+    """Refuse demos recorded with other data settings than ``expected`` (e.g. ``variant``, ``history``),
+    as the dataset's run log (``collect_runs.json``) states them; a setting the log predates counts as
+    ``RECORDED_DEFAULTS``'s."""
+    path = Path(root) / RUNS_LOG
+    runs = json.loads(path.read_text()) if path.is_file() else []
+    recorded = next((run["settings"] for run in reversed(runs) if "settings" in run), None)
+    if recorded is None:
+        return
+    wrong = {k: (recorded.get(k, RECORDED_DEFAULTS.get(k)), v) for k, v in expected.items()
+             if recorded.get(k, RECORDED_DEFAULTS.get(k)) != v}
+    if wrong:
+        raise ValueError(f"the demos at {root} were recorded with other settings than this agent's: "
+                         + ", ".join(f"{k} {old!r} (demos) vs {new!r} (agent)" for k, (old, new) in wrong.items())
+                         + "; record demos with the same --variant/--history (collect_demos.py) or train with theirs")
 
 
 def demo_buffer(root: str | Path, repo_id: str | None = None, capacity: int | None = None,

@@ -87,6 +87,9 @@ class TrainConfig:
     for 3-axis ones)."""
     variant: Variant = "default"
     """Task variant (``tasks.VARIANTS``)."""
+    history: int = 0
+    """Past per-step states stacked into the policy state (``ServoStateWrapper``); demos must have
+    been recorded with the same (collect_demos.py --data.history)."""
     num_distractors: int = 4
     """Distractor objects per scene."""
     num_envs: int = 1
@@ -178,7 +181,7 @@ def train(cfg: TrainConfig) -> dict:
     changes = _resume_changes(cfg, state) if state is not None else {}
     cfg.out.mkdir(parents=True, exist_ok=True)
     horizon = {} if cfg.max_episode_steps is None else {"max_episode_steps": cfg.max_episode_steps}
-    env_kwargs = dict(variant=cfg.variant, num_distractors=cfg.num_distractors, **horizon)
+    env_kwargs = dict(variant=cfg.variant, num_distractors=cfg.num_distractors, history=cfg.history, **horizon)
     env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
     eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
     sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed, "obs_dim": env.single_state_space.shape[0],
@@ -201,7 +204,8 @@ def train(cfg: TrainConfig) -> dict:
         generator = torch.Generator().manual_seed(cfg.seed)
     sampler = online
     if cfg.bc_warmstart:
-        from pipeline.rl.demos import demo_buffer  # imports lerobot: only when needed
+        from pipeline.rl.demos import check_demo_settings, demo_buffer  # imports lerobot: only when needed
+        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history)
         demos = demo_buffer(cfg.demos)  # executed actions: consistent (s, a, s') for the critic
         if not logs["warmstart"]:
             t0 = time.perf_counter()

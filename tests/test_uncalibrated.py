@@ -1,0 +1,132 @@
+"""The uncalibrated variant of UR5eVisualServo-v1: a camera mount (psi, tilt) and focal length drawn
+per episode, the action in the flange frame, and the history-stacked policy state."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from pipeline.expert import MinkExpert
+from pipeline.perception.servo_state import ServoStateWrapper, current_step_state
+from tasks import ENV_ID
+from tasks.visual_servo import mount_rotation
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make(ENV_ID, variant="uncalibrated", obs_mode="rgb+segmentation")
+    yield e
+    e.close()
+
+
+def target_centroid(obs) -> tuple[np.ndarray, int]:
+    seg = obs["sensor_data"]["wrist"]["segmentation"][0, ..., 0].numpy()
+    ys, xs = np.nonzero(seg == int(obs["extra"]["target_seg_id"][0]))
+    return np.array([xs.mean() + 0.5, ys.mean() + 0.5]), len(xs)
+
+
+def test_mounts_are_drawn_per_episode_and_the_projection_matches_the_rendered_camera(env):
+    mounts = []
+    for seed in range(6):
+        obs, _ = env.reset(seed=seed)
+        mount = obs["extra"]["camera_mount"][0].numpy()
+        mounts.append(mount)
+        assert -180 <= mount[0] <= 180 and 0 <= mount[1] <= 3 and 0.8 <= mount[3] <= 1.25
+        centroid, pixels = target_centroid(obs)
+        assert pixels > 50, "the target must start in view"
+        np.testing.assert_allclose(obs["extra"]["target_pixel"][0].numpy(), centroid, atol=2.0)
+        np.testing.assert_array_equal(env.unwrapped.camera_mount[0].numpy(), mount)
+    assert len({round(float(m[0]), 3) for m in mounts}) == 6
+    again, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(again["extra"]["camera_mount"][0].numpy(), mounts[3])
+
+
+@pytest.mark.parametrize("psi, direction", [(0.0, (-1, 0)), (90.0, (0, 1)), (180.0, (1, 0)), (-90.0, (0, -1))])
+def test_flange_x_velocity_moves_the_target_along_the_predicted_image_axis(psi, direction):
+    """The true image x axis is (cos psi, sin psi) of the flange frame, so a flange +x motion is
+    (cos psi, -sin psi) in the true camera's axes and the scene moves the opposite way in the image:
+    psi = 90 deg sends the target down the image (+y), where the calibrated camera sends it left (-x)."""
+    moved = {}
+    for k in (1.0, 1.25):
+        e = gym.make(ENV_ID, variant="uncalibrated", mount_psi_range=(psi, psi), mount_tilt_max=0.0,
+                     focal_factor_range=(k, k))
+        obs, _ = e.reset(seed=0)
+        for _ in range(2):  # past the PD drives' start-up lag
+            obs, *_ = e.step(np.array([1.0, 0.0]))
+        before = obs["extra"]["target_pixel"][0].numpy()
+        for _ in range(5):
+            obs, *_ = e.step(np.array([1.0, 0.0]))
+        moved[k] = obs["extra"]["target_pixel"][0].numpy() - before
+        e.close()
+    unit = moved[1.0] / np.linalg.norm(moved[1.0])
+    assert unit @ np.array(direction, dtype=float) > 0.995
+    assert 12 < np.linalg.norm(moved[1.0]) < 25  # 5 steps x 5 mm at ~0.29 m depth with f = 222 px: ~19 px
+    np.testing.assert_allclose(moved[1.25], 1.25 * moved[1.0], rtol=1e-3)  # the focal factor scales the image
+
+
+def test_the_privileged_expert_reaches_the_goal_where_the_target_is_centred(env):
+    obs, _ = env.reset(seed=4)
+    expert = MinkExpert.from_env(env)
+    for _ in range(60):
+        obs, reward, terminated, truncated, info = env.step(expert(obs))
+        if terminated.any():
+            break
+    assert bool(info["success"][0]) and float(info["px_error"][0]) < 1.0
+    centroid, _ = target_centroid(obs)
+    np.testing.assert_allclose(centroid, [128, 128], atol=1.5)
+    np.testing.assert_allclose(obs["extra"]["camera_pose"][0, :3].numpy(),
+                               obs["extra"]["goal_camera_pose"][0, :3].numpy(), atol=2e-3)
+
+
+def test_mount_rotation_spins_about_the_axis_then_tilts():
+    spin = mount_rotation(np.deg2rad(90.0), 0.0, 0.0)
+    np.testing.assert_allclose(spin @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    tilted = mount_rotation(0.0, np.deg2rad(3.0), np.deg2rad(30.0))
+    assert np.degrees(np.arccos(tilted[2, 2])) == pytest.approx(3.0)
+    np.testing.assert_allclose(tilted.T @ tilted, np.eye(3), atol=1e-12)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(mount_psi_range=(0.0, 10.0)), "only apply"),
+    (dict(variant="uncalibrated", focal_factor_range=(1.2, 1.0)), "focal factor"),
+    (dict(variant="hard", control_mode="pd_tool_vel"), "pd_tool_vel_z"),
+])
+def test_bad_mount_arguments_raise_clear_errors(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        gym.make(ENV_ID, **kwargs)
+
+
+class _FixedMatcher:
+    """A stand-in with the matcher interface that reports the simulator's true target pixel."""
+    name, estimates_scale = "true_pixel", False
+
+    def __init__(self, task):
+        self.task = task
+
+    def prepare(self, templates):
+        return templates
+
+    def match_batch(self, images, templates):
+        px = self.task._target_pixel
+        return torch.cat([px, torch.ones(len(px), 1)], -1)
+
+
+def test_history_stacks_past_states_oldest_first_and_restarts_at_reset():
+    base = gym.make(ENV_ID, variant="uncalibrated")
+    env = ServoStateWrapper(base, matcher=_FixedMatcher(base.unwrapped), history=2)
+    try:
+        assert env.single_state_space.shape == (15,)
+        obs, _ = env.reset(seed=0)
+        first = obs["state"][0].reshape(3, 5)
+        assert torch.equal(first[0], first[2]) and torch.equal(first[1], first[2])
+        states = [first[2]]
+        for action in ([0.5, 0.0], [0.0, -0.5], [0.2, 0.2]):
+            obs, *_ = env.step(np.array(action))
+            states.append(obs["state"][0].reshape(3, 5)[2])
+            np.testing.assert_allclose(current_step_state(obs["state"], 2)[0, 3:].numpy(), action, atol=1e-6)
+        assert torch.equal(obs["state"][0].reshape(3, 5), torch.stack(states[-3:]))
+        obs, _ = env.reset(seed=1)
+        blocks = obs["state"][0].reshape(3, 5)
+        assert torch.equal(blocks[0], blocks[2]) and torch.all(blocks[:, 3:] == 0)
+    finally:
+        env.close()
