@@ -46,7 +46,8 @@ def make_controller(name: str, env, checkpoint: Path | None = None, ibvs_gain: f
         expert = MinkExpert.from_env(env)
         return lambda obs: torch.as_tensor(expert(obs))
     if name == "ibvs":
-        return proportional_policy(ibvs_gain, error_key="matcher", action_dim=env.unwrapped.single_action_space.shape[0])
+        action_dim = env.unwrapped.single_action_space.shape[0]
+        return proportional_policy(ibvs_gain, error_key="matcher", action_dim=action_dim)
     if name == "broyden":
         from pipeline.broyden import BroydenIBVS
         return BroydenIBVS(env.unwrapped.num_envs, env.unwrapped.single_action_space.shape[0])

@@ -79,7 +79,8 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1 if args.num_envs > 1 else 2)  # workers have one thread each
     try:
         writer = DemoWriter(args.root, args.repo_id, num_axes=config.num_axes,
-                            state_names=default_state_names(config.num_axes, config.history), resume=args.resume, overwrite=args.overwrite, settings=config.data_settings(),
+                            state_names=default_state_names(config.num_axes, config.history), resume=args.resume,
+                            overwrite=args.overwrite, settings=config.data_settings(),
                             run_info=dict(args=json.loads(json.dumps(asdict(args), default=str))))
     except (OSError, ValueError) as error:  # exists / not a directory / schema / settings / damaged
         sys.exit(f"collect_demos: {error}")

@@ -241,7 +241,8 @@ class UR5eVisualServoEnv(BaseEnv):
         if not (self.mount_psi_range[0] <= self.mount_psi_range[1] and 0 <= self.mount_tilt_max
                 and 0 < self.focal_factor_range[0] <= self.focal_factor_range[1]):
             raise ValueError(f"bad camera-mount ranges: psi {self.mount_psi_range} deg (low <= high), tilt max "
-                             f"{self.mount_tilt_max} deg (>= 0), focal factor {self.focal_factor_range} (0 < low <= high)")
+                             f"{self.mount_tilt_max} deg (>= 0), focal factor {self.focal_factor_range} "
+                             "(0 < low <= high)")
         if num_distractors < 0:
             raise ValueError(f"num_distractors must be >= 0, got {num_distractors}")
         if not 0.0 <= same_colour_prob <= 1.0:
@@ -304,8 +305,8 @@ class UR5eVisualServoEnv(BaseEnv):
         draws = []
         for seed in self._episode_seed:
             r = np.random.RandomState([int(seed), 2])
-            draws.append([r.uniform(*self.mount_psi_range), r.uniform(0.0, self.mount_tilt_max), r.uniform(-180.0, 180.0),
-                          r.uniform(*self.focal_factor_range)])
+            draws.append([r.uniform(*self.mount_psi_range), r.uniform(0.0, self.mount_tilt_max),
+                          r.uniform(-180.0, 180.0), r.uniform(*self.focal_factor_range)])
         draws = np.asarray(draws, dtype=np.float64)
         rotations = np.stack([mount_rotation(*np.deg2rad(d[:3])) for d in draws])  # true optical in nominal optical
         sapien_axes = OPTICAL_TO_CAMERA_LINK  # camera_link (SAPIEN camera axes) in camera_optical

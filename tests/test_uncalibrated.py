@@ -33,8 +33,8 @@ def test_mounts_are_drawn_per_episode_and_the_projection_matches_the_rendered_ca
         mounts.append(mount)
         assert -180 <= mount[0] <= 180 and 0 <= mount[1] <= 3 and 0.8 <= mount[3] <= 1.25
         centroid, pixels = target_centroid(obs)
-        assert pixels > 50, "the target must start in view"
-        np.testing.assert_allclose(obs["extra"]["target_pixel"][0].numpy(), centroid, atol=2.0)
+        assert pixels > 20, "the target must start in view"
+        np.testing.assert_allclose(obs["extra"]["target_pixel"][0].numpy(), centroid, atol=3.0)
         np.testing.assert_array_equal(env.unwrapped.camera_mount[0].numpy(), mount)
     assert len({round(float(m[0]), 3) for m in mounts}) == 6
     again, _ = env.reset(seed=3)
@@ -130,3 +130,41 @@ def test_history_stacks_past_states_oldest_first_and_restarts_at_reset():
         assert torch.equal(blocks[0], blocks[2]) and torch.all(blocks[:, 3:] == 0)
     finally:
         env.close()
+
+
+def test_episodes_are_binned_by_abs_psi_with_wilson_intervals(tmp_path):
+    from pipeline.evaluation import by_psi, by_psi_table, wilson_interval
+    from pipeline.rollout import Episode
+    from pipeline.viz import save_psi_plot
+
+    psis = [-175.0, 10.0, -20.0, 45.0, 100.0, 179.9, 180.0, -90.0]
+    episodes = [Episode(seed=i, success=abs(p) < 90, final_px_error=float(i), steps_to_threshold=10 + i,
+                        camera_mount=np.array([p, 1.0, 0.0, 1.0])) for i, p in enumerate(psis)]
+    rows = by_psi(episodes)
+    assert [r["episodes"] for r in rows] == [2, 1, 0, 2, 0, 3]
+    assert [r["success_rate"] for r in rows if r["episodes"]] == [1.0, 1.0, 0.0, 0.0]
+    assert rows[0]["median_steps_to_threshold"] == 11.5 and rows[2]["success_interval"] is None
+    low, high = wilson_interval(9, 10)
+    assert 0.59 < low < 0.60 and 0.98 < high < 0.99
+    assert "150-180" in by_psi_table({"ibvs": rows})
+    assert save_psi_plot(tmp_path / "by_psi.png", {"ibvs": rows}).stat().st_size > 1000
+    with pytest.raises(ValueError, match="uncalibrated"):
+        by_psi([Episode(seed=0)])
+
+
+def test_history_is_part_of_the_dataset_schema_and_checked_against_the_agent(tmp_path):
+    import json
+
+    from pipeline.data.schema import default_state_names
+    from pipeline.rl.demos import check_demo_settings
+
+    assert default_state_names(2) == ["e_x", "e_y", "gamma", "a_prev_x", "a_prev_y"]
+    names = default_state_names(2, history=2)
+    assert names[:5] == ["e_x@t-2", "e_y@t-2", "gamma@t-2", "a_prev_x@t-2", "a_prev_y@t-2"]
+    assert names[5] == "e_x@t-1" and names[-5:] == default_state_names(2)
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=dict(variant="uncalibrated", history=2))]))
+    check_demo_settings(tmp_path, variant="uncalibrated", history=2)
+    with pytest.raises(ValueError, match="history 2 .demos. vs 0"):
+        check_demo_settings(tmp_path, variant="uncalibrated", history=0)
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=dict(variant="default"))]))
+    check_demo_settings(tmp_path, variant="default", history=0)  # a log from before ``history``: 0

@@ -25,6 +25,7 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.data.validate import RUNS_LOG
+from pipeline.perception.servo_state import step_state_size
 from pipeline.rl.buffer import ReplayBuffer
 
 RECORDED_DEFAULTS = dict(variant="default", history=0)
@@ -72,15 +73,25 @@ def check_demo_settings(root: str | Path, **expected) -> None:
 
 
 def demo_buffer(root: str | Path, repo_id: str | None = None, capacity: int | None = None,
-                actions: Actions = "executed") -> ReplayBuffer:
-    """A demo ``ReplayBuffer`` (``is_demo=True``) with every usable transition of the dataset at ``root``."""
+                actions: Actions = "executed", history: int | None = None) -> ReplayBuffer:
+    """A demo ``ReplayBuffer`` (``is_demo=True``) with every usable transition of the dataset at ``root``.
+
+    ``history``: keep only the last history + 1 per-step states of a state recorded with a longer
+    history (the same episodes as a recording with that history; None: the state as recorded)."""
     root = Path(root)
     dataset = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
     table = dataset.hf_dataset
     columns = [c for c in (*COLUMNS, "next.truncated") if c in table.column_names]
     frames = table.select_columns(columns).with_format("numpy")[:]
     truncated = frames.get("next.truncated", np.zeros_like(frames["next.done"]))
+    state = frames["observation.state"]
+    if history is not None:
+        keep = (history + 1) * step_state_size(frames["action"].shape[1])
+        if keep > state.shape[1]:
+            raise ValueError(f"{root} holds states of {state.shape[1]} entries, fewer than the {keep} of history "
+                             f"{history}; record the demos with --history {history} or more")
+        state = state[:, -keep:]
     transitions = transitions_from_frames(
-        frames["observation.state"], frames["action"], frames["next.reward"], frames["next.done"].astype(bool),
+        state, frames["action"], frames["next.reward"], frames["next.done"].astype(bool),
         truncated.astype(bool), frames["episode_index"], frames["frame_index"], actions)
     return ReplayBuffer.from_arrays(**transitions, capacity=capacity, is_demo=True)

@@ -89,7 +89,7 @@ class TrainConfig:
     """Task variant (``tasks.VARIANTS``)."""
     history: int = 0
     """Past per-step states stacked into the policy state (``ServoStateWrapper``); demos must have
-    been recorded with the same (collect_demos.py --data.history)."""
+    been recorded with the same (collect_demos.py --history)."""
     num_distractors: int = 4
     """Distractor objects per scene."""
     num_envs: int = 1

@@ -1,0 +1,87 @@
+"""Behaviour cloning of the expert's demos with several history lengths k, on the same episodes.
+
+    python scripts/collect_demos.py --variant uncalibrated --history 6 --noise 0.3 --episodes 50 --root D
+    python scripts/history_bc.py --demos D --histories 0 1 3 6 --episodes 50 --out reports/history_bc
+
+The demos must have been recorded with a history >= max(k); for each k the policy state is the last
+k + 1 per-step states of the recorded one (``demo_buffer(history=k)``), so every k sees the same
+frames. Each k: BC of the clean expert labels (``SACAgent.pretrain_actor``, the warm start's BC), then
+a deterministic evaluation on held-out seeds on an env with that history. Writes results.json (and,
+on the uncalibrated variants, by_psi.json/.md/.png) and config.json to --out; prints one JSON line
+per k, the last line being all of them.
+"""
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import _runtime_env  # noqa: F401,E402  (before torch)
+
+import torch  # noqa: E402
+import tyro  # noqa: E402
+
+from pipeline.evaluation import EVAL_SEED_OFFSET, agent_policy, by_psi, by_psi_table, evaluate  # noqa: E402
+from pipeline.rl.demos import demo_buffer  # noqa: E402
+from pipeline.rl.sac import SACAgent, SACConfig  # noqa: E402
+from pipeline.servo_env import make_servo_env  # noqa: E402
+from pipeline.viz import save_psi_plot  # noqa: E402
+from tasks import Variant  # noqa: E402
+from tasks.visual_servo import UNCALIBRATED_VARIANTS  # noqa: E402
+
+
+@dataclass
+class HistoryBCArgs:
+    demos: Path
+    """LeRobot dataset from collect_demos.py, recorded with --history >= max(--histories)."""
+    histories: tuple[int, ...] = (0, 1, 3)
+    """History lengths k to compare."""
+    variant: Variant = "uncalibrated"
+    """Task variant of the demos and the evaluation."""
+    episodes: int = 50
+    """Held-out evaluation episodes per k (seeds from EVAL_SEED_OFFSET)."""
+    bc_steps: int = 2000
+    """BC steps (batch 256)."""
+    seed: int = 0
+    """Seed of the networks and the BC batches."""
+    out: Path = Path("reports/history_bc")
+    """Output directory."""
+    threads: int = 1
+    """Torch CPU threads."""
+    verbose: bool = False
+    """Let third-party warnings and logs through."""
+
+
+def main(argv=None) -> dict:
+    args = tyro.cli(HistoryBCArgs, args=argv, description=__doc__)
+    torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
+    results, bins = {}, {}
+    for k in args.histories:
+        demos = demo_buffer(args.demos, actions="recorded", history=k)
+        env = make_servo_env(variant=args.variant, history=k)
+        try:
+            cfg = SACConfig(obs_dim=env.single_state_space.shape[0],
+                            action_dim=env.unwrapped.single_action_space.shape[0], bc_steps=args.bc_steps,
+                            seed=args.seed)
+            agent = SACAgent(cfg)
+            bc_loss = agent.pretrain_actor(demos)
+            summary, episodes = evaluate(env, agent_policy(agent), args.episodes, EVAL_SEED_OFFSET, desc=f"k={k}")
+        finally:
+            env.close()
+        agent.save(args.out / f"agent_bc_k{k}.pt")
+        results[f"k={k}"] = dict(history=k, demo_transitions=len(demos), bc_loss=bc_loss, **summary)
+        if args.variant in UNCALIBRATED_VARIANTS:
+            bins[f"BC k={k}"] = by_psi(episodes)
+        print(json.dumps(results[f"k={k}"]))
+    (args.out / "results.json").write_text(json.dumps(results, indent=2))
+    if bins:
+        (args.out / "by_psi.json").write_text(json.dumps(bins, indent=2))
+        (args.out / "by_psi.md").write_text(by_psi_table(bins))
+        save_psi_plot(args.out / "by_psi.png", bins, title=f"BC of the expert, {args.variant}, {args.episodes} episodes")
+    print(json.dumps(results))
+    return results
+
+
+if __name__ == "__main__":
+    main()
