@@ -53,7 +53,7 @@ class BroydenJacobian:
         j = self.jacobian[rows]
         jt = np.transpose(j, (0, 2, 1))
         normal = jt @ j + damping * np.eye(j.shape[2])
-        return np.linalg.solve(normal, np.einsum("nio,no->ni", jt, target))
+        return np.linalg.solve(normal, np.einsum("nio,no->ni", jt, target)[..., None])[..., 0]
 
 
 @dataclass
@@ -68,7 +68,7 @@ class BroydenConfig:
     """Probe steps per action axis."""
     alpha: float = 1.0
     """Broyden update rate in (0, 1]."""
-    min_update_action: float = 0.05
+    min_update_action: float = 0.2
     """Smallest |a(t-1)| (normalised) that updates J: near the goal the actions are tiny and the
     feature change is mostly matcher noise."""
     damping: float = 1e-6

@@ -9,6 +9,7 @@ import torch
 from pipeline.expert import MinkExpert
 from pipeline.perception.servo_state import ServoStateWrapper, current_step_state
 from tasks import ENV_ID
+from tasks.ur5e import CAMERA_MOUNT_LINK, CAMERA_OPTICAL_LINK, OPTICAL_TO_CAMERA_LINK
 from tasks.visual_servo import mount_rotation
 
 
@@ -76,6 +77,16 @@ def test_the_privileged_expert_reaches_the_goal_where_the_target_is_centred(env)
     np.testing.assert_allclose(centroid, [128, 128], atol=1.5)
     np.testing.assert_allclose(obs["extra"]["camera_pose"][0, :3].numpy(),
                                obs["extra"]["goal_camera_pose"][0, :3].numpy(), atol=2e-3)
+
+
+def test_camera_link_axes_constant_matches_the_urdf(env):
+    from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
+
+    env.reset(seed=0)
+    links = env.unwrapped.agent.robot.links_map
+    optical = quaternion_to_matrix(links[CAMERA_OPTICAL_LINK].pose.q)[0].double().numpy()
+    sapien_camera = quaternion_to_matrix(links[CAMERA_MOUNT_LINK].pose.q)[0].double().numpy()
+    np.testing.assert_allclose(optical.T @ sapien_camera, OPTICAL_TO_CAMERA_LINK, atol=1e-5)
 
 
 def test_mount_rotation_spins_about_the_axis_then_tilts():
