@@ -179,3 +179,18 @@ def test_history_is_part_of_the_dataset_schema_and_checked_against_the_agent(tmp
         check_demo_settings(tmp_path, variant="uncalibrated", history=0)
     (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=dict(variant="default"))]))
     check_demo_settings(tmp_path, variant="default", history=0)  # a log from before ``history``: 0
+
+
+def test_hard_is_the_uncalibrated_mount_on_the_realistic_scenes():
+    e = gym.make(ENV_ID, variant="hard", obs_mode="rgb+segmentation")
+    try:
+        assert e.action_space.shape == (3,)
+        for seed in (0, 1):
+            obs, _ = e.reset(seed=seed)
+            assert {"camera_mount", "start_height", "occluder_cover"} <= set(obs["extra"])
+            centroid, pixels = target_centroid(obs)
+            if float(obs["extra"]["occluder_cover"][0]) == 0:  # an occluder moves the visible part's centroid
+                np.testing.assert_allclose(obs["extra"]["target_pixel"][0].numpy(), centroid, atol=3.0)
+            assert pixels > 20
+    finally:
+        e.close()
