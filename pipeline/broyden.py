@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pipeline.perception.servo_state import current_step_state, feature_indices
+from pipeline.perception.servo_state import current_step_state, state_layout
 
 
 class BroydenJacobian:
@@ -87,7 +87,7 @@ class BroydenIBVS:
         if c.probe_steps < 1 or not 0 < c.probe <= 1:
             raise ValueError(f"probe_steps must be >= 1 and probe in (0, 1], got {c.probe_steps}, {c.probe}")
         self.num_envs, self.action_dim = num_envs, action_dim
-        self.features = feature_indices(action_dim)
+        self.features = list(state_layout(action_dim)[0])
         self.estimator = BroydenJacobian(num_envs, len(self.features), action_dim, c.alpha)
         self.steps = np.zeros(num_envs, dtype=int)
         """Actions taken since each env's reset."""

@@ -46,6 +46,19 @@ SCALE_ACTION_DIM = 3
 REWARD_SOURCES = ("true", "matcher")
 
 
+def state_layout(action_dim: int, history: int = 0) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Where s(t) holds (the error to the goal: e_x, e_y[, e_s]; a(t-1)) for an ``action_dim``-axis
+    action, for every one of the ``history`` + 1 stacked steps (oldest first; the error entries in
+    the order e_x, e_y[, e_s] per step). Both are zero with the camera at rest at the goal; gamma
+    (entry 2 of each step) is not."""
+    with_scale = action_dim == SCALE_ACTION_DIM
+    step = 3 + with_scale + action_dim
+    error = (0, 1, 3) if with_scale else (0, 1)
+    action = tuple(range(3 + with_scale, step))
+    return (tuple(k * step + i for k in range(history + 1) for i in error),
+            tuple(k * step + i for k in range(history + 1) for i in action))
+
+
 def step_state_size(action_dim: int) -> int:
     """Length of one per-step state s(t): e (2), gamma, e_s with a 3-axis action, a(t-1)."""
     return 3 + (action_dim == SCALE_ACTION_DIM) + action_dim
@@ -54,11 +67,6 @@ def step_state_size(action_dim: int) -> int:
 def current_step_state(state: torch.Tensor, action_dim: int) -> torch.Tensor:
     """s(t) from a (possibly history-stacked) policy state (N, (k + 1) * step_state_size)."""
     return state[:, -step_state_size(action_dim):]
-
-
-def feature_indices(action_dim: int) -> list[int]:
-    """Indices of the image features in s(t): (e_x, e_y), and e_s with a 3-axis action."""
-    return [0, 1, 3] if action_dim == SCALE_ACTION_DIM else [0, 1]
 
 
 class ServoStateWrapper(gym.Wrapper):
