@@ -194,7 +194,7 @@ def train(cfg: TrainConfig) -> dict:
     env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
     eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
     action_dim = env.unwrapped.single_action_space.shape[0]
-    error_dims, previous_action_dims = state_layout(action_dim)
+    error_dims, previous_action_dims = state_layout(action_dim, cfg.history)
     sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed, "obs_dim": env.single_state_space.shape[0],
                            "e_thresh": env.unwrapped.E_THRESH, "action_dim": action_dim,
                            "error_dims": error_dims, "previous_action_dims": previous_action_dims,
