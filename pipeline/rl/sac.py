@@ -186,7 +186,8 @@ class SACAgent:
         term linear in the next state's error below the threshold (Eq. 4 pays nothing there)."""
         if self.cfg.reward == "paper":
             return batch.reward
-        error = torch.linalg.norm(batch.next_obs[:, :2], dim=-1) / self.cfg.e_thresh
+        current_xy = list(self.cfg.error_dims[-self.cfg.action_dim:][:2])  # (e_x, e_y) of s', the newest step
+        error = torch.linalg.norm(batch.next_obs[:, current_xy], dim=-1) / self.cfg.e_thresh
         return batch.reward - self.cfg.precision_weight * torch.where(error < 1, error, 0.0)
 
     @torch.no_grad()

@@ -101,6 +101,9 @@ class TrainConfig:
     for 3-axis ones)."""
     variant: Variant = "default"
     """Task variant (``tasks.VARIANTS``)."""
+    history: int = 0
+    """Past per-step states stacked into the policy state (``ServoStateWrapper``); demos must have
+    been recorded with the same (collect_demos.py --history)."""
     num_distractors: int = 4
     """Distractor objects per scene."""
     num_envs: int = 1
@@ -203,12 +206,12 @@ def train(cfg: TrainConfig) -> dict:
     cfg.out.mkdir(parents=True, exist_ok=True)
     horizon = {} if cfg.max_episode_steps is None else {"max_episode_steps": cfg.max_episode_steps}
     pixels = cfg.agent == "pixels"
-    env_kwargs = dict(variant=cfg.variant, num_distractors=cfg.num_distractors, image_size=cfg.pixels.image_size,
-                      observation="pixels" if pixels else "matcher", **horizon)
+    env_kwargs = dict(variant=cfg.variant, num_distractors=cfg.num_distractors, history=cfg.history,
+                      image_size=cfg.pixels.image_size, observation="pixels" if pixels else "matcher", **horizon)
     env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
     eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
     state_dim, action_dim = env.single_state_space.shape[0], env.unwrapped.single_action_space.shape[0]
-    error_dims, previous_action_dims = state_layout(action_dim)  # matcher state (pixels: no goal-rest term)
+    error_dims, previous_action_dims = state_layout(action_dim, cfg.history)  # matcher state (pixels: no goal-rest)
     sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed,
                            "obs_dim": state_dim + (cfg.pixels.feature_dim if pixels else 0),
                            "e_thresh": env.unwrapped.E_THRESH, "action_dim": action_dim,
@@ -233,7 +236,8 @@ def train(cfg: TrainConfig) -> dict:
         generator = torch.Generator().manual_seed(cfg.seed)
     sampler = online
     if cfg.bc_warmstart:
-        from pipeline.rl.demos import demo_buffer  # imports lerobot: only when needed
+        from pipeline.rl.demos import check_demo_settings, demo_buffer  # imports lerobot: only when needed
+        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history)
         demos = demo_buffer(cfg.demos)  # executed actions: consistent (s, a, s') for the critic
         if not logs["warmstart"]:
             t0 = time.perf_counter()
