@@ -45,7 +45,7 @@ class SampleArgs:
 def main():
     args = tyro.cli(SampleArgs, description=__doc__)
     if args.episodes < 1:
-        parser.error("--episodes must be >= 1")
+        raise SystemExit("scene_samples: --episodes must be >= 1")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     realistic = args.variant in REALISTIC_SCENE_VARIANTS
     kinds = REALISTIC_KINDS if realistic else OBJECT_KINDS
