@@ -22,6 +22,7 @@ import torch
 from tqdm import tqdm
 
 from pipeline.rollout import Episode, Policy, proportional_policy, run_episodes, summarize
+from pipeline.stats import wilson_interval
 
 EVAL_SEED_OFFSET = 1_000_000
 TRAIN_SEED_OFFSET = 500_000
@@ -160,16 +161,6 @@ def by_psi(episodes: list[Episode], bin_deg: float = PSI_BIN_DEG) -> list[dict]:
                          median_final_px_error=summary["median_final_px_error"],
                          median_steps_to_threshold=summary["median_steps_to_threshold"]))
     return rows
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float] | None:
-    """95 % Wilson score interval of a success rate (None for n = 0)."""
-    if n == 0:
-        return None
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, float(centre - half)), min(1.0, float(centre + half))
 
 
 def by_psi_table(rows_by_controller: dict[str, list[dict]]) -> str:

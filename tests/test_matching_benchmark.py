@@ -5,7 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.perception.benchmark import Frames, hits_of, target_component, wilson_interval, zoom_frames
+from pipeline.perception.benchmark import Frames, hits_of, target_component, zoom_frames
+from pipeline.stats import wilson_interval
 from pipeline.perception.real_pairs import ImagePair, box_iou, load_pairs, score_matches
 
 
@@ -13,6 +14,8 @@ def test_wilson_interval_known_values():
     assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
     assert wilson_interval(45, 50) == pytest.approx((0.7864, 0.9565), abs=1e-4)
     assert wilson_interval(0, 0) == (0.0, 1.0)
+    for n in range(1, 60):  # the interval holds the rate even where rounding would put it a hair outside
+        assert all(wilson_interval(k, n)[0] <= k / n <= wilson_interval(k, n)[1] for k in range(n + 1))
 
 
 def test_target_component_is_the_largest_piece_of_the_target():

@@ -144,7 +144,8 @@ def test_history_stacks_past_states_oldest_first_and_restarts_at_reset():
 
 
 def test_episodes_are_binned_by_abs_psi_with_wilson_intervals(tmp_path):
-    from pipeline.evaluation import by_psi, by_psi_table, wilson_interval
+    from pipeline.evaluation import by_psi, by_psi_table
+    from pipeline.stats import wilson_interval
     from pipeline.rollout import Episode
     from pipeline.viz import save_psi_plot
 
@@ -154,7 +155,7 @@ def test_episodes_are_binned_by_abs_psi_with_wilson_intervals(tmp_path):
     rows = by_psi(episodes)
     assert [r["episodes"] for r in rows] == [2, 1, 0, 2, 0, 3]
     assert [r["success_rate"] for r in rows if r["episodes"]] == [1.0, 1.0, 0.0, 0.0]
-    assert rows[0]["median_steps_to_threshold"] == 11.5 and rows[2]["success_interval"] is None
+    assert rows[0]["median_steps_to_threshold"] == 11.5 and rows[2]["success_interval"] == (0.0, 1.0)
     low, high = wilson_interval(9, 10)
     assert 0.59 < low < 0.60 and 0.98 < high < 0.99
     assert "150-180" in by_psi_table({"ibvs": rows})

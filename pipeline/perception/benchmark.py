@@ -11,7 +11,6 @@ template prepared beforehand (the paper excludes initialisation too).
 """
 
 import json
-import math
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -25,9 +24,9 @@ from tqdm import tqdm
 import tasks
 from pipeline.perception import DeepNCCMatcher, TemplateMatcher
 from pipeline.rollout import run_episode
+from pipeline.stats import wilson_interval
 
 MAX_RANDOM_STEPS = 10
-WILSON_Z = 1.96
 THROUGHPUT_BATCH = 32
 
 
@@ -130,16 +129,6 @@ def zoom_frames(frames: Frames, low: float, high: float, seed: int = 0) -> tuple
     zoomed = dict(vars(frames), images=np.stack(images), target_masks=np.stack(masks),
                   centroids=(frames.centroids - centre) * factors[:, None] + centre)
     return Frames(**zoomed), factors
-
-
-def wilson_interval(hits: int, n: int, z: float = WILSON_Z) -> tuple[float, float]:
-    """95 % Wilson score interval of a binomial proportion."""
-    if n == 0:
-        return 0.0, 1.0
-    p = hits / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def run_method(matcher: TemplateMatcher, frames: Frames) -> dict:
