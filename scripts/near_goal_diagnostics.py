@@ -72,9 +72,10 @@ def diagnose(agent: SACAgent, obs: torch.Tensor, expert_action: torch.Tensor, ga
     cos = torch.nn.functional.cosine_similarity(grad, obs[:, :2], dim=-1)
     q_in, e_in_px = q[inside].numpy(), error[inside].numpy() * HALF_IMAGE_PX
     std_in = float(log_std[inside].exp().mean())
-    gain = float(torch.diagonal(gain_at_rest(agent, obs[inside]), dim1=-2, dim2=-1).mean())
+    rest = rest_error(agent, obs[inside])
+    gain = float(torch.diagonal(gain_at_rest(agent, obs[inside], rest), dim1=-2, dim2=-1).mean())
     return dict(
-        rest_px=round(float(torch.linalg.norm(rest_error(agent, obs[inside]), dim=-1).median()) * HALF_IMAGE_PX, 3),
+        rest_px=round(float(torch.linalg.norm(rest, dim=-1).median()) * HALF_IMAGE_PX, 3),
         gain_in=round(gain, 2), contraction_in=round(1 - gain * gain_px / HALF_IMAGE_PX, 3),
         action_gap_in=round(float((action.detach() - expert_action)[inside].abs().mean()), 4),
         std_in=round(std_in, 4), jitter_px_in=round(std_in * gain_px, 3), alpha=round(agent.alpha, 4),

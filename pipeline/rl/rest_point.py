@@ -64,12 +64,13 @@ def rest_error(agent, state: Tensor, iterations: int = 6) -> Tensor:
     return error
 
 
-def gain_at_rest(agent, state: Tensor) -> Tensor:
+def gain_at_rest(agent, state: Tensor, rest: Tensor | None = None) -> Tensor:
     """d tanh(mu) / d e at the rest point (N, action_dim, action_dim): the servo's gain where it
-    stops, in action units per normalised error (the IBVS law a = k e has k I)."""
+    stops, in action units per normalised error (the IBVS law a = k e has k I). ``rest``: the
+    states' ``rest_error`` if already solved."""
     action, base = _action_of_error(agent, state)
     with torch.no_grad():
-        return vmap(jacrev(action))(rest_error(agent, state), base)
+        return vmap(jacrev(action))(rest_error(agent, state) if rest is None else rest, base)
 
 
 class TrimmedPolicy:
