@@ -309,4 +309,9 @@ class SACAgent:
         """An agent from ``agent.pt`` / ``agent_bc.pt``, or from a run's ``checkpoint.pt`` (which nests
         the agent under ``"agent"`` beside the replay buffer and logs)."""
         state = torch.load(path, weights_only=True)
-        return cls.from_state_dict(state["agent"] if "agent" in state and "config" not in state else state)
+        state = state["agent"] if "agent" in state and "config" not in state else state
+        if "encoder" in state and cls is SACAgent:
+            raise ValueError(f"{path} is a pixel agent (train_sac.py --agent pixels); load it with "
+                             "pipeline.rl.drq.PixelSACAgent.load - evaluate.py --checkpoint takes state agents only, "
+                             "the pixel run's own eval.csv / final_eval.json hold its held-out evaluation")
+        return cls.from_state_dict(state)
