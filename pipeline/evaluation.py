@@ -44,6 +44,7 @@ def make_controller(name: str, env, checkpoint: Path | None = None, ibvs_gain: f
         from pipeline.rl.rest_point import TrimmedPolicy
         from pipeline.rl.sac import SACAgent
         agent = SACAgent.load(checkpoint)
+        check_state_size(agent, env, checkpoint)
         return TrimmedPolicy(agent) if trim else agent_policy(agent)
     if name == "expert":
         from pipeline.expert import MinkExpert
@@ -60,6 +61,21 @@ def make_controller(name: str, env, checkpoint: Path | None = None, ibvs_gain: f
         dim = env.unwrapped.single_action_space.shape[0]
         return lambda obs: torch.rand(env.unwrapped.num_envs, dim, generator=generator) * 2 - 1
     raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLERS}")
+
+
+def check_state_size(agent, env, checkpoint: Path) -> None:
+    """Refuse a checkpoint whose state size is not the env's, naming the ``--history`` it was trained with."""
+    from pipeline.perception.servo_state import step_state_size
+    action_dim = env.unwrapped.single_action_space.shape[0]
+    step = step_state_size(action_dim)
+    env_size = env.single_state_space.shape[0]
+    if agent.cfg.action_dim != action_dim:
+        raise ValueError(f"{checkpoint} acts on {agent.cfg.action_dim} axes, this env on {action_dim}: evaluate it "
+                         f"on the variant / control mode it was trained on")
+    if agent.cfg.obs_dim != env_size:
+        trained = f"--history {agent.cfg.obs_dim // step - 1}" if agent.cfg.obs_dim % step == 0 else "another state"
+        raise ValueError(f"{checkpoint} takes a {agent.cfg.obs_dim}-entry state ({trained}), this env gives "
+                         f"{env_size} (--history {env_size // step - 1}); pass the history it was trained with")
 
 
 def evaluate(env, policy: Policy, num_episodes: int, seed_offset: int = EVAL_SEED_OFFSET,

@@ -164,6 +164,21 @@ def test_episodes_are_binned_by_abs_psi_with_wilson_intervals(tmp_path):
         by_psi([Episode(seed=0)])
 
 
+def test_a_checkpoint_trained_with_another_history_is_refused_naming_it(env, tmp_path):
+    from pipeline.evaluation import make_controller
+    from pipeline.rl.sac import SACAgent, SACConfig
+    wrapped = ServoStateWrapper(env, matcher=_FixedMatcher(env.unwrapped), history=0)
+    path = tmp_path / "agent.pt"
+    SACAgent(SACConfig(obs_dim=15, action_dim=2)).save(path)
+    with pytest.raises(ValueError, match="--history 2.*gives 5 .--history 0"):
+        make_controller("checkpoint", wrapped, checkpoint=path)
+    SACAgent(SACConfig(obs_dim=5, action_dim=2)).save(path)
+    assert make_controller("checkpoint", wrapped, checkpoint=path) is not None
+    SACAgent(SACConfig(obs_dim=7, action_dim=3)).save(path)
+    with pytest.raises(ValueError, match="acts on 3 axes"):
+        make_controller("checkpoint", wrapped, checkpoint=path)
+
+
 def test_history_is_part_of_the_dataset_schema_and_checked_against_the_agent(tmp_path):
     import json
 
