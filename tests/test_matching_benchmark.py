@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.perception.benchmark import Frames, hits_of, target_component, zoom_frames
+from pipeline.perception.benchmark import Frames, hits_of, subsets, target_component, zoom_frames
 from pipeline.stats import wilson_interval
 from pipeline.perception.real_pairs import ImagePair, box_iou, load_pairs, score_matches
 
@@ -33,6 +33,19 @@ def test_hits_need_a_finite_point_inside_the_mask():
     frames = Frames(*(np.zeros(1),) * 3, np.repeat(mask, 4, 0), *(np.zeros(1),) * 4)
     predictions = np.array([[3.0, 2.0, 1], [5.99, 4.99, 1], [6.0, 3.0, 1], [np.nan, np.nan, 0]])
     assert hits_of(predictions, frames).tolist() == [True, True, False, False]
+
+
+def test_the_breakdown_splits_frames_by_the_target_s_visible_area():
+    n = 8
+    masks = np.zeros((n, 16, 16), bool)
+    for i in range(n):
+        masks[i, :i + 1, :i + 1] = True  # areas 1, 4, ..., 64 px^2
+    rng = np.random.default_rng(0)
+    frames = Frames(np.arange(n), np.zeros((n, 16, 16, 3), np.uint8), np.zeros((n, 4, 4, 3), np.uint8), masks,
+                    np.zeros((n, 2)), rng.uniform(size=(n, 4)), np.zeros((n, 2), int), rng.uniform(size=(n, 2, 3)))
+    parts = subsets(frames)
+    assert parts["target_area_lowest_quartile"].tolist() == [True, True, False, False, False, False, False, False]
+    assert parts["target_area_highest_quartile"].tolist() == [False] * 6 + [True, True]
 
 
 # ---------------------------------------------------------------- zoomed frames

@@ -168,9 +168,11 @@ def hits_of(predictions: np.ndarray, frames: Frames) -> np.ndarray:
 
 
 def subsets(frames: Frames, zoom: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """Named boolean frame subsets for the breakdown: lighting extremes, look-alike distractors and,
-    for zoomed frames (``zoom_frames``), the zoom's lowest and highest quartile."""
+    """Named boolean frame subsets for the breakdown: lighting extremes, the target's visible area
+    (px^2: small = seen from high up or occluded), look-alike distractors and, for zoomed frames
+    (``zoom_frames``), the zoom's lowest and highest quartile."""
     brightness, diffuse = frames.light_params[:, 2], frames.light_params[:, 3]
+    area = frames.target_masks.reshape(len(frames), -1).sum(1)
     colour_distance = np.linalg.norm(frames.object_colours[:, 1:] - frames.object_colours[:, :1], axis=-1)
     same_colour = colour_distance < SIMILAR_COLOUR_DISTANCE  # (N, distractors)
     same_kind = frames.object_kinds[:, 1:] == frames.object_kinds[:, :1]
@@ -182,6 +184,8 @@ def subsets(frames: Frames, zoom: np.ndarray | None = None) -> dict[str, np.ndar
         "brightness_highest_quartile": brightness >= np.quantile(brightness, 0.75),
         "diffuse_lowest_quartile": diffuse <= np.quantile(diffuse, 0.25),
         "diffuse_highest_quartile": diffuse >= np.quantile(diffuse, 0.75),
+        "target_area_lowest_quartile": area <= np.quantile(area, 0.25),
+        "target_area_highest_quartile": area >= np.quantile(area, 0.75),
         "distractor_same_colour": same_colour.any(1),
         "distractor_same_kind": same_kind.any(1),
         "distractor_same_colour_and_kind": (same_colour & same_kind).any(1),
