@@ -25,7 +25,8 @@ from typing import Callable, Collection, Iterator, Sequence
 import numpy as np
 import torch
 
-from tasks.visual_servo import wrist_rgb
+from tasks.ur5e import HOME_CAMERA_HEIGHT, UR5eWristCam
+from tasks.visual_servo import CONTROL_FREQ, wrist_rgb
 
 Policy = Callable[[dict], torch.Tensor]
 
@@ -184,17 +185,39 @@ def summarize(episodes: list[Episode]) -> dict:
     )
 
 
-def proportional_policy(gain: float = 10.0, error_key: str = "true", action_dim: int = 2) -> Policy:
+HEIGHT_GAIN = 0.3 / (UR5eWristCam.MAX_SPEED / CONTROL_FREQ)
+"""Action per metre of height error: removes 30 % of it per 10 Hz step below saturation (60 /m)."""
+SCALE_GAIN = HOME_CAMERA_HEIGHT * HEIGHT_GAIN
+"""Action per unit of log-scale error e_s (18): at the goal height z* a small e_s is a height error
+of about -z* e_s, so this is HEIGHT_GAIN in image terms."""
+
+
+def proportional_policy(gain: float = 10.0, error_key: str = "true", action_dim: int = 2,
+                        scale_gain: float = SCALE_GAIN) -> Policy:
     """Classic IBVS proportional law a = clip(gain * e, -1, 1) on the true error (``"true"``) or on
     the matcher error e = the first two entries of s(t) (``"matcher"``; s(t) is the last per-step
     block of a history-stacked state with ``action_dim`` action axes). With the camera looking
     straight down, the nominal interaction matrix for an image-plane translation is a positive
     multiple of the identity, so the law needs no Jacobian; ``gain`` 10 removes ~30% of the error per
-    step below saturation. With an uncalibrated mount it is the same law, acting in the flange frame."""
-    from pipeline.perception.servo_state import current_step_state
+    step below saturation. With an uncalibrated mount it is the same law, acting in the flange frame.
+
+    With a 3-axis action v_z moves the camera along its optical axis (+: down, toward the table):
+    the matcher law adds a_z = -scale_gain * e_s (e_s = log sigma - log sigma* < 0: the target looks
+    smaller than at the goal, so the camera is too high and goes down); the true law uses the height
+    error instead, a_z = HEIGHT_GAIN * (camera z - goal z) in metres."""
+    from pipeline.perception.servo_state import SCALE_ACTION_DIM, current_step_state
+
+    if action_dim not in (2, SCALE_ACTION_DIM):
+        raise ValueError(f"the IBVS law drives 2 or {SCALE_ACTION_DIM} action axes, not {action_dim}")
 
     def policy(obs: dict) -> torch.Tensor:
-        error = (obs["extra"]["true_error"] if error_key == "true"
-                 else current_step_state(obs["state"], action_dim)[:, :2])
-        return torch.clamp(gain * error, -1.0, 1.0)
+        if error_key == "true":
+            error = obs["extra"]["true_error"]
+            axial = HEIGHT_GAIN * obs["extra"]["height_error"][:, None] if action_dim == SCALE_ACTION_DIM else None
+        else:
+            state = current_step_state(obs["state"], action_dim)
+            error = state[:, :2]
+            axial = -scale_gain * state[:, 3:4] if action_dim == SCALE_ACTION_DIM else None
+        action = gain * error if axial is None else torch.cat([gain * error, axial], -1)
+        return torch.clamp(action, -1.0, 1.0)
     return policy

@@ -101,6 +101,9 @@ Variant = Literal[VARIANTS]
 """A variant name, as a type (command lines list the choices)."""
 OBJECT_KINDS = ("box", "sphere", "cylinder", "capsule")
 TEMPLATE_SIZE = 32
+CONTROL_FREQ = 10
+"""Control steps per second (Hz); the physics runs at 100 Hz."""
+
 CONTROL_MODES = {"default": "pd_tool_vel", "realistic": "pd_tool_vel_z", "uncalibrated": "pd_tool_vel",
                  "hard": "pd_tool_vel_z"}
 """The action space of each variant: (v_x, v_y), or (v_x, v_y, v_z) where the start height varies."""
@@ -270,7 +273,7 @@ class UR5eVisualServoEnv(BaseEnv):
     # ------------------------------------------------------------------ configuration
     @property
     def _default_sim_config(self):
-        return SimConfig(sim_freq=100, control_freq=10)
+        return SimConfig(sim_freq=100, control_freq=CONTROL_FREQ)
 
     @property
     def _default_sensor_configs(self):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.rollout import proportional_policy
 from tasks import ENV_ID
 from tasks.textures import PHOTO_SOURCES, load_photo, procedural_image, texture_bank
 from tasks.ur5e import CAMERA_OPTICAL_LINK, HOME_CAMERA_HEIGHT, HOME_QPOS, camera_height_qpos
@@ -128,11 +129,9 @@ def test_success_needs_the_goal_height(env):
         obs, reward, terminated, truncated, info = env.step(torch.cat([xy, torch.zeros(1, 1)], -1))
     assert float(info["px_error"][0]) < 5 and not bool(info["within_threshold"][0]) and not bool(info["success"][0])
     assert float(reward[0]) == -1.0
+    ibvs = proportional_policy(10.0, error_key="true", action_dim=3)  # camera z points down: too high -> v_z > 0
     for _ in range(100):
-        xy = torch.clamp(10 * obs["extra"]["true_error"], -1, 1)
-        # camera z axis points down: height above the goal -> positive v_z
-        vz = torch.clamp(30 * obs["extra"]["height_error"][:, None], -1, 1)
-        obs, reward, terminated, truncated, info = env.step(torch.cat([xy, vz], -1))
+        obs, reward, terminated, truncated, info = env.step(ibvs(obs))
         if bool(terminated[0]):
             break
     assert bool(info["success"][0]) and abs(float(info["height_error"][0])) < UR5eVisualServoEnv.HEIGHT_TOL

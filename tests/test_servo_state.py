@@ -127,6 +127,18 @@ def test_three_axis_state_holds_the_log_scale_error(hncc):
     torch.testing.assert_close(obs["state"][:, 4:], torch.tensor([[0.0, 0.0, 1.0]]))
 
 
+def test_ibvs_drives_the_height_from_the_scale_error(hncc):
+    from pipeline.rollout import proportional_policy
+    env = ServoStateWrapper(DiscWorld(fail_step=50, action_dim=3, start_radius=DiscWorld.RADIUS / 1.25), matcher=hncc)
+    policy = proportional_policy(8.0, error_key="matcher", action_dim=3)
+    obs, _ = env.reset()
+    first = policy(obs)
+    assert float(first[0, 2]) > 0  # the disc looks smaller than at the goal: towards the table
+    for _ in range(12):
+        obs, *_ = env.step(policy(obs))
+    assert abs(float(obs["state"][0, 3])) < 0.05 and torch.linalg.norm(obs["state"][:, :2]) < DiscWorld.E_THRESH
+
+
 def test_three_axis_state_needs_a_scale_estimating_matcher():
     with pytest.raises(ValueError, match="estimates scale"):
         ServoStateWrapper(DiscWorld(action_dim=3), matcher=make_matcher("pixel_ncc"))
