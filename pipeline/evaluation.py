@@ -5,7 +5,8 @@ Controllers (``make_controller``):
   point moved to the goal (``pipeline.rl.rest_point.TrimmedPolicy``);
 - ``expert``: the privileged mink expert (reads the true goal pose);
 - ``ibvs``: the classic proportional IBVS law on the matcher's error, a = clip(k e, -1, 1) (the
-  nominal interaction matrix; on the uncalibrated variants it acts in the flange frame);
+  nominal interaction matrix; on the uncalibrated variants it acts in the flange frame; with a
+  3-axis action the matcher's scale error drives v_z, ``rollout.proportional_policy``);
 - ``broyden``: uncalibrated IBVS, the image Jacobian probed and then estimated online with Broyden
   updates from the same matcher error (``pipeline.broyden``);
 - ``random``: uniform random actions.
