@@ -14,6 +14,7 @@ Metrics of one episode (design.md "Success"):
 - ``success``: the env's success flag at the end (true error below the threshold for the last
   10 steps);
 - ``final_px_error``: ||true error|| in pixels at the last step;
+- ``final_height_error_cm``: camera z - goal z at the last step (cm; the realistic scenes' v_z);
 - ``steps_to_threshold``: the first step (1-based) whose true error was below the threshold,
   ``None`` if never;
 - ``episode_return`` and ``length`` (steps).
@@ -36,6 +37,8 @@ class Episode:
     seed: int
     success: bool = False
     final_px_error: float = float("nan")
+    final_height_error_cm: float = float("nan")
+    """Camera z - goal z at the last step, cm (0 where the height is fixed)."""
     steps_to_threshold: int | None = None
     episode_return: float = 0.0
     length: int = 0
@@ -57,7 +60,7 @@ class Episode:
 
     def metrics(self) -> dict:
         return dict(seed=self.seed, success=self.success, final_px_error=self.final_px_error,
-                    steps_to_threshold=self.steps_to_threshold, episode_return=self.episode_return, length=self.length)
+                    final_height_error_cm=self.final_height_error_cm, steps_to_threshold=self.steps_to_threshold, episode_return=self.episode_return, length=self.length)
 
 
 @dataclass
@@ -154,6 +157,7 @@ def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[S
             if step.done or (max_steps is not None and episode.length >= max_steps):
                 episode.success = bool(info["success"][i])
                 episode.final_px_error = float(info["px_error"][i])
+                episode.final_height_error_cm = 100 * float(info["height_error"][i])
                 if keep_final_obs:
                     episode.final_obs = _row(next_obs, i)
                 finished[episode.seed] = running.pop(i)

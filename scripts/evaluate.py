@@ -28,6 +28,7 @@ from typing import Literal
 
 import _runtime_env  # noqa: F401,E402  (before torch)
 
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
@@ -39,7 +40,7 @@ from pipeline.distributed import with_ray_default  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
 from pipeline.viz import pick_frames, save_psi_plot, save_servo_strip  # noqa: E402
 from tasks import Variant  # noqa: E402
-from tasks.visual_servo import UNCALIBRATED_VARIANTS  # noqa: E402
+from tasks.visual_servo import CONTROL_MODES, UNCALIBRATED_VARIANTS  # noqa: E402
 from tasks.ur5e import WRIST_CAMERA_SIZE  # noqa: E402
 
 
@@ -140,6 +141,9 @@ def main(argv=None) -> dict:
                 policy = make_controller(controller, env, checkpoint=checkpoint, ibvs_gain=args.ibvs_gain, trim=trim)
                 summary, episodes = evaluate(env, policy, args.episodes, args.seed_offset, desc=name,
                                              record_first=True)
+            if CONTROL_MODES[args.variant] == "pd_tool_vel_z":  # the height is servoed too (success: within 1 cm)
+                summary["median_final_abs_height_error_cm"] = float(np.median([abs(e.final_height_error_cm)
+                                                                               for e in episodes]))
             results[name] = summary
             episodes_by_name[name] = episodes
             first = episodes[0]

@@ -137,6 +137,16 @@ def test_success_needs_the_goal_height(env):
     assert bool(info["success"][0]) and abs(float(info["height_error"][0])) < UR5eVisualServoEnv.HEIGHT_TOL
 
 
+def test_episodes_report_the_final_height_error(env):
+    from pipeline.rollout import run_episode
+    still = run_episode(env, lambda obs: torch.zeros(1, 3), 0, max_steps=3)
+    obs, _ = env.reset(seed=0)
+    assert still.final_height_error_cm == pytest.approx(100 * float(obs["extra"]["height_error"][0]), abs=0.05)
+    servoed = run_episode(env, proportional_policy(10.0, error_key="true", action_dim=3), 0)
+    assert servoed.success and abs(servoed.final_height_error_cm) < 100 * UR5eVisualServoEnv.HEIGHT_TOL
+    assert servoed.metrics()["final_height_error_cm"] == servoed.final_height_error_cm
+
+
 def test_realistic_without_clutter_or_distractors():
     env = gym.make(ENV_ID, variant="realistic", num_clutter=0, num_distractors=0)
     try:
