@@ -2,6 +2,7 @@
 
     python scripts/ablate_perception.py --seeds 3 --online-episodes 100 --out runs/ablate_perception
     python scripts/ablate_perception.py --seeds 1 --online-episodes 30 --eval-every 10 --eval-episodes 10
+    python scripts/ablate_perception.py --seeds 3 --only-seeds 2 ...   # one seed in another process, then rerun
 
 Trains, from scratch, at the same online-episode budget and with the same seeds, per seed:
 (a) ``state``: SAC on the matcher state s(t) = (e_x, e_y, gamma, a(t-1)) (``train_sac.py``'s run);
@@ -74,6 +75,10 @@ class AblateArgs:
     """The pixel agent's images and encoder."""
     threads: int = 1
     """Torch CPU threads."""
+    only_seeds: tuple[int, ...] = ()
+    """Train only these seeds (of 0 .. seeds-1) and write no report: split the runs across processes
+    or machines sharing --out (each seed in one process only), then rerun without it for the report
+    (finished runs are skipped)."""
 
 
 def run_config(args: AblateArgs, arm: str, seed: int) -> TrainConfig:
@@ -188,12 +193,18 @@ def main(argv=None) -> dict:
     args = tyro.cli(AblateArgs, args=argv, description=__doc__)
     if args.seeds < 1 or args.online_episodes < 1:
         sys.exit("ablate_perception: --seeds and --online-episodes must be >= 1")
+    if not set(args.only_seeds) <= set(range(args.seeds)):
+        sys.exit(f"ablate_perception: --only-seeds {args.only_seeds} must lie in 0 .. {args.seeds - 1} (--seeds)")
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "ablation_config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
-    for seed in range(args.seeds):
+    if not args.only_seeds:
+        (args.out / "ablation_config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
+    for seed in args.only_seeds or range(args.seeds):
         for arm in args.arms:
             run(run_config(args, arm, seed))
+    if args.only_seeds:
+        print(f"ablate_perception: seeds {args.only_seeds} done; rerun without --only-seeds for the report")
+        return {}
     results = {arm: arm_summary(args, arm) for arm in args.arms}
     summaries = {arm: s for arm, (s, _) in results.items()}
     save_curves(args.out / "success_vs_episodes.png", {arm: c for arm, (_, c) in results.items()}, args.seeds)

@@ -194,3 +194,19 @@ def test_ablation_summaries_first_80pct_and_the_interval_over_seeds_and_episodes
     assert 0.2 <= lo < 0.5 < hi <= 0.8
     lo_seeds, hi_seeds = bootstrap_ci([0.2, 0.8], [1000, 1000])  # seeds disagree: the interval spans them
     assert lo_seeds < 0.3 and hi_seeds > 0.7
+
+
+def test_ablation_only_seeds_runs_those_seeds_and_leaves_the_report_to_the_full_command(tmp_path, monkeypatch):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import ablate_perception
+
+    calls = []
+    monkeypatch.setattr(ablate_perception, "run", lambda cfg: calls.append((cfg.agent, cfg.seed, cfg.out.name)))
+    assert ablate_perception.main(["--seeds", "3", "--only-seeds", "2", "--out", str(tmp_path)]) == {}
+    assert calls == [("state", 2, "state_seed2"), ("pixels", 2, "pixels_seed2")]
+    assert not (tmp_path / "ablation.json").exists() and not (tmp_path / "ablation_config.json").exists()
+    with pytest.raises(SystemExit, match="0 .. 2"):
+        ablate_perception.main(["--seeds", "3", "--only-seeds", "3", "--out", str(tmp_path)])
