@@ -60,7 +60,8 @@ class Episode:
 
     def metrics(self) -> dict:
         return dict(seed=self.seed, success=self.success, final_px_error=self.final_px_error,
-                    final_height_error_cm=self.final_height_error_cm, steps_to_threshold=self.steps_to_threshold, episode_return=self.episode_return, length=self.length)
+                    final_height_error_cm=self.final_height_error_cm, steps_to_threshold=self.steps_to_threshold,
+                    episode_return=self.episode_return, length=self.length)
 
 
 @dataclass

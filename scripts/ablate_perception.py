@@ -66,7 +66,8 @@ class AblateArgs:
     learning_starts: int = 1000
     """Random-action env steps before the first update (both arms)."""
     max_episode_steps: int | None = None
-    """Horizon override (None: the task's 200 steps); for smoke tests."""
+    """Horizon override of training and evaluation episodes (None: the task's 200 steps); 50 makes
+    the pixel arm affordable on a CPU (docs/design.md, "Perception ablation")."""
     state_sac: SACConfig = field(default_factory=SACConfig)
     """SAC of the matcher-state arm (the project's defaults: UTD 4, batch 256)."""
     pixel_sac: SACConfig = field(default_factory=lambda: SACConfig(utd_ratio=1, batch_size=128))

@@ -52,9 +52,9 @@ def state_layout(action_dim: int, history: int = 0) -> tuple[tuple[int, ...], tu
     the order e_x, e_y[, e_s] per step). Both are zero with the camera at rest at the goal; gamma
     (entry 2 of each step) is not."""
     with_scale = action_dim == SCALE_ACTION_DIM
-    step = 3 + with_scale + action_dim
+    step = step_state_size(action_dim)
     error = (0, 1, 3) if with_scale else (0, 1)
-    action = tuple(range(3 + with_scale, step))
+    action = tuple(range(step - action_dim, step))
     return (tuple(k * step + i for k in range(history + 1) for i in error),
             tuple(k * step + i for k in range(history + 1) for i in action))
 
