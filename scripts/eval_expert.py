@@ -1,6 +1,6 @@
 """Measure the mink expert on seeded UR5eVisualServo-v1 episodes (the raw task: no matcher).
 
-    python scripts/eval_expert.py --episodes 200 [--variant realistic] [--control-mode pd_tool_vel_z] [--noise 0.0]
+    python scripts/eval_expert.py --episodes 200 [--variant realistic] [--control-mode pd_tool_vel_z] [--noise 0.0] [--probe-steps 2]
 
 Prints the success rate, the median final pixel error, the median final |height error| and the
 median first step at which the task's goal condition (``within_threshold``: true error below
@@ -37,6 +37,8 @@ class ExpertArgs:
     """Action space (None: the variant's; 2 axes on default, 3 on realistic)."""
     noise: float = 0.0
     """DART noise std on the executed action (normalised action units)."""
+    probe_steps: int = 0
+    """Probe steps before servoing (``collect_demos.py --probe-steps``; uncalibrated variants)."""
     verbose: bool = False
     """Let third-party warnings and logs through."""
 
@@ -52,7 +54,8 @@ def main(argv=None) -> dict:
     start = time.time()
     seeds = [args.seed + i for i in range(args.episodes)]
     episodes = []
-    for episode in tqdm(run_episodes(env, make_dart_expert(env, args.noise), seeds, on_step=keep_height),
+    expert = make_dart_expert(env, args.noise, args.probe_steps)
+    for episode in tqdm(run_episodes(env, expert, seeds, on_step=keep_height),
                         total=len(seeds), unit="episode"):
         episodes.append(episode)
         if not episode.success:
@@ -61,7 +64,8 @@ def main(argv=None) -> dict:
     seconds = time.time() - start
     env.close()
     heights = [height_error[e.seed] for e in episodes]
-    summary = dict(variant=args.variant, axes=env.action_space.shape[-1], noise=args.noise, **summarize(episodes),
+    summary = dict(variant=args.variant, axes=env.action_space.shape[-1], noise=args.noise,
+                   probe_steps=args.probe_steps, **summarize(episodes),
                    max_final_px_error=round(max(e.final_px_error for e in episodes), 3),
                    median_final_height_error_cm=round(100 * float(np.median(heights)), 3),
                    max_final_height_error_cm=round(100 * float(np.max(heights)), 3),

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.data.collect import PROBE_ACTION, DartExpert
 from pipeline.expert import MinkExpert
 from pipeline.perception.servo_state import ServoStateWrapper, current_step_state
 from tasks import ENV_ID
@@ -77,6 +78,29 @@ def test_the_privileged_expert_reaches_the_goal_where_the_target_is_centred(env)
     np.testing.assert_allclose(centroid, [128, 128], atol=1.5)
     np.testing.assert_allclose(obs["extra"]["camera_pose"][0, :3].numpy(),
                                obs["extra"]["goal_camera_pose"][0, :3].numpy(), atol=2e-3)
+
+
+def test_the_probing_expert_probes_first_at_every_reset_and_the_probe_reveals_psi(env):
+    """The first ``probe_steps`` actions are the noise-free probe (recorded as the label too), then the
+    DART expert servoes; the probe moves the target opposite to the flange's x axis seen in the true
+    image, -(cos psi, -sin psi) (see the flange-velocity test), so a history holding it identifies psi."""
+    policy = DartExpert(MinkExpert.from_env(env), noise=0.3, num_envs=1, probe_steps=2)
+    for seed in (5, 6):
+        obs, _ = env.reset(seed=seed)
+        policy.reset([0], [seed])
+        start = obs["extra"]["target_pixel"][0].numpy()
+        for _ in range(2):
+            executed = policy(obs).numpy()
+            np.testing.assert_array_equal(executed, [[PROBE_ACTION, 0.0]])
+            np.testing.assert_array_equal(policy.clean, executed)
+            obs, *_ = env.step(executed)
+        moved = obs["extra"]["target_pixel"][0].numpy() - start
+        psi = np.radians(float(obs["extra"]["camera_mount"][0, 0]))
+        assert 4 < np.linalg.norm(moved) < 10
+        assert moved @ -np.array([np.cos(psi), -np.sin(psi)]) / np.linalg.norm(moved) > 0.98
+        executed = policy(obs).numpy()
+        assert not np.allclose(policy.clean, [[PROBE_ACTION, 0.0]])  # servoing now, with noise on top
+        assert not np.allclose(executed, policy.clean)
 
 
 def test_camera_link_axes_constant_matches_the_urdf(env):

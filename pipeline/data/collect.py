@@ -44,6 +44,10 @@ class CollectConfig:
     history: int = 0
     """Past per-step states stacked into ``observation.state`` (``ServoStateWrapper``; the schema's
     state names say so, ``pipeline.data.schema.default_state_names``)."""
+    probe_steps: int = 0
+    """Steps at each episode's start in which the expert probes instead of servoing: it applies
+    (and records) ``PROBE_ACTION``, without noise, so a policy that sees a history can tell the
+    camera mount from the image motion before the first servo step (uncalibrated variants; 0: none)."""
 
     @property
     def num_axes(self) -> int:
@@ -57,29 +61,49 @@ class CollectConfig:
                                    control_mode=self.control_mode or CONTROL_MODES[self.variant])
 
 
+PROBE_ACTION = 1.0
+"""The probe: full speed along the action's x axis (normalised units). From rest the arm moves the
+target by ~2.4 px in the first step's image and more in the next (the velocity loop lags by about a
+step), against ~0.2 px of matcher jitter; one 2-D image displacement fixes the mount's rotation and
+focal factor (a similarity of the image plane)."""
+
+
 class DartExpert:
     """The mink expert as a batched policy: returns the executed (noisy) action and keeps the clean
     one in ``clean`` for the dataset. Each env's noise comes from a generator seeded by its episode's
-    seed, so an episode's noise depends only on its seed."""
+    seed, so an episode's noise depends only on its seed. The first ``probe_steps`` steps of an
+    episode apply the probe (``CollectConfig.probe_steps``) as both the clean and the executed action."""
 
-    def __init__(self, expert: MinkExpert, noise: float, num_envs: int):
-        self.expert, self.noise = expert, noise
+    def __init__(self, expert: MinkExpert, noise: float, num_envs: int, probe_steps: int = 0):
+        if probe_steps < 0:
+            raise ValueError(f"probe_steps must be >= 0, got {probe_steps}")
+        self.expert, self.noise, self.probe_steps = expert, noise, probe_steps
         self.rngs = [np.random.default_rng(0) for _ in range(num_envs)]
+        self.steps = np.zeros(num_envs, dtype=int)
+        """Actions taken since each env's reset."""
         self.clean = None
 
     def reset(self, env_indices: list[int], seeds: list[int]) -> None:
         for i, seed in zip(env_indices, seeds):
             self.rngs[i] = np.random.default_rng(seed)
+            self.steps[i] = 0
 
     def __call__(self, obs: dict) -> torch.Tensor:
         self.clean = self.expert(obs)
         executed = [inject_noise(self.clean[i:i + 1], self.noise, rng) for i, rng in enumerate(self.rngs)]
-        return torch.as_tensor(np.concatenate(executed))
+        executed = np.concatenate(executed)
+        probing = self.steps < self.probe_steps
+        if probing.any():
+            self.clean = self.clean.copy()
+            self.clean[probing] = executed[probing] = 0.0
+            self.clean[probing, 0] = executed[probing, 0] = PROBE_ACTION
+        self.steps += 1
+        return torch.as_tensor(executed)
 
 
-def make_dart_expert(env, noise: float) -> DartExpert:
+def make_dart_expert(env, noise: float, probe_steps: int = 0) -> DartExpert:
     """The DART expert policy for ``env`` (one per env; a module-level function, so Ray can ship it)."""
-    return DartExpert(MinkExpert.from_env(env), noise, env.unwrapped.num_envs)
+    return DartExpert(MinkExpert.from_env(env), noise, env.unwrapped.num_envs, probe_steps)
 
 
 def make_demo_env(config: CollectConfig, num_envs: int = 1):
@@ -108,12 +132,12 @@ def expert_episodes(seeds: list[int], config: CollectConfig, num_envs: int = 1,
         from pipeline.distributed import connect, ray_episodes
 
         connect(ray_address, num_cpus=num_envs)
-        yield from ray_episodes(seeds, partial(make_demo_env, config), partial(make_dart_expert, noise=config.noise),
+        yield from ray_episodes(seeds, partial(make_demo_env, config), partial(make_dart_expert, noise=config.noise, probe_steps=config.probe_steps),
                                 _keep_frame, num_workers=num_envs)
         return
     env = make_demo_env(config, num_envs)
     try:
-        policy = make_dart_expert(env, config.noise)
+        policy = make_dart_expert(env, config.noise, config.probe_steps)
         yield from run_episodes(env, policy, seeds, on_step=_keep_frame(policy))
     finally:
         env.close()
