@@ -1,6 +1,7 @@
 """Measure the mink expert on seeded UR5eVisualServo-v1 episodes (the raw task: no matcher).
 
-    python scripts/eval_expert.py --episodes 200 [--variant realistic] [--control-mode pd_tool_vel_z] [--noise 0.0] [--probe-steps 2]
+    python scripts/eval_expert.py --episodes 200 [--variant realistic] [--control-mode pd_tool_vel_z] [--noise 0.0]
+    python scripts/eval_expert.py --variant uncalibrated --probe-steps 2     # the expert that probes first
 
 Prints the success rate, the median final pixel error, the median final |height error| and the
 median first step at which the task's goal condition (``within_threshold``: true error below

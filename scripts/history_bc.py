@@ -2,6 +2,7 @@
 
     python scripts/collect_demos.py --variant uncalibrated --history 6 --noise 0.3 --episodes 50 --root D
     python scripts/history_bc.py --demos D --histories 0 1 3 6 --episodes 50 --out reports/history_bc
+    python scripts/history_bc.py --demos D --histories 1 2 4 --mount-rotation-augment   # psi-augmented BC
 
 The demos must have been recorded with a history >= max(k); for each k the policy state is the last
 k + 1 per-step states of the recorded one (``demo_buffer(history=k)``), so every k sees the same
@@ -23,6 +24,7 @@ import tyro  # noqa: E402
 from pipeline.evaluation import EVAL_SEED_OFFSET, agent_policy, by_psi, by_psi_table, evaluate  # noqa: E402
 from pipeline.rl.demos import demo_buffer  # noqa: E402
 from pipeline.rl.sac import SACAgent, SACConfig  # noqa: E402
+from pipeline.rl.train import sac_config_for_env  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
 from pipeline.viz import save_psi_plot  # noqa: E402
 from tasks import Variant  # noqa: E402
@@ -43,6 +45,8 @@ class HistoryBCArgs:
     """BC steps (batch 256)."""
     seed: int = 0
     """Seed of the networks and the BC batches."""
+    mount_rotation_augment: bool = False
+    """Turn each BC batch's image errors by random angles (``SACConfig.mount_rotation_augment``)."""
     out: Path = Path("reports/history_bc")
     """Output directory."""
     threads: int = 1
@@ -61,10 +65,8 @@ def main(argv=None) -> dict:
         demos = demo_buffer(args.demos, actions="recorded", history=k)
         env = make_servo_env(variant=args.variant, history=k)
         try:
-            cfg = SACConfig(obs_dim=env.single_state_space.shape[0],
-                            action_dim=env.unwrapped.single_action_space.shape[0], bc_steps=args.bc_steps,
-                            seed=args.seed)
-            agent = SACAgent(cfg)
+            agent = SACAgent(sac_config_for_env(SACConfig(), env, k, bc_steps=args.bc_steps, seed=args.seed,
+                                                mount_rotation_augment=args.mount_rotation_augment))
             bc_loss = agent.pretrain_actor(demos)
             summary, episodes = evaluate(env, agent_policy(agent), args.episodes, EVAL_SEED_OFFSET, desc=f"k={k}")
         finally:

@@ -8,6 +8,9 @@ import torch
 
 from pipeline.data.collect import PROBE_ACTION, DartExpert
 from pipeline.expert import MinkExpert
+from pipeline.perception.servo_state import state_layout
+from pipeline.rl.augment import image_error_pairs, rotate_image_errors
+from pipeline.rl.buffer import Batch
 from pipeline.perception.servo_state import ServoStateWrapper, current_step_state
 from tasks import ENV_ID
 from tasks.ur5e import CAMERA_MOUNT_LINK, CAMERA_OPTICAL_LINK, OPTICAL_TO_CAMERA_LINK
@@ -101,6 +104,46 @@ def test_the_probing_expert_probes_first_at_every_reset_and_the_probe_reveals_ps
         executed = policy(obs).numpy()
         assert not np.allclose(policy.clean, [[PROBE_ACTION, 0.0]])  # servoing now, with noise on top
         assert not np.allclose(executed, policy.clean)
+
+
+def test_turning_the_mount_turns_the_image_errors_the_way_the_augmentation_does():
+    """The premise of ``pipeline.rl.augment``: the same scene seen with psi = 0 and psi = 70 deg (no
+    tilt) puts the target at image offsets that differ by a turn of theta = -70 deg."""
+    offsets = {}
+    for psi in (0.0, 70.0):
+        e = gym.make(ENV_ID, variant="uncalibrated", mount_psi_range=(psi, psi), mount_tilt_max=0.0,
+                     focal_factor_range=(1.0, 1.0))
+        obs, _ = e.reset(seed=2)
+        offsets[psi] = obs["extra"]["target_pixel"][0].numpy() - 128.0
+        e.close()
+    assert np.linalg.norm(offsets[0.0]) > 20
+    theta = np.radians(-70.0)
+    turned = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]]) @ offsets[0.0]
+    np.testing.assert_allclose(offsets[70.0], turned, atol=1.5)
+
+
+def test_mount_rotation_augmentation_turns_every_stacked_error_of_s_and_next_s_by_one_angle():
+    """3-axis action, history 1: per step (e_x, e_y, gamma, e_s, a_x, a_y, a_z); only (e_x, e_y) of
+    each step turn, all by the transition's angle, in s and s' alike; e_s, gamma, actions stay."""
+    error_dims, _ = state_layout(3, history=1)
+    pairs = image_error_pairs(error_dims, 3)
+    assert pairs.tolist() == [[0, 1], [7, 8]]
+    obs, next_obs = torch.randn(64, 14), torch.randn(64, 14)
+    batch = Batch(obs=obs, action=torch.randn(64, 3), reward=torch.randn(64), next_obs=next_obs,
+                  terminated=torch.zeros(64), is_demo=torch.zeros(64, dtype=torch.bool))
+    out = rotate_image_errors(batch, pairs, torch.Generator().manual_seed(1))
+    others = [i for i in range(14) if i not in (0, 1, 7, 8)]
+    for a, b in ((obs, out.obs), (next_obs, out.next_obs)):
+        torch.testing.assert_close(b[:, others], a[:, others])
+        for i, j in pairs.tolist():
+            torch.testing.assert_close(b[:, [i, j]].norm(dim=-1), a[:, [i, j]].norm(dim=-1))
+    angle = lambda v: torch.atan2(v[:, 1], v[:, 0])  # noqa: E731
+    turn = [torch.remainder(angle(b[:, [i, j]]) - angle(a[:, [i, j]]), 2 * torch.pi)
+            for a, b in ((obs, out.obs), (next_obs, out.next_obs)) for i, j in pairs.tolist()]
+    for t in turn[1:]:
+        torch.testing.assert_close(t, turn[0], atol=1e-4, rtol=0)
+    assert float(turn[0].std()) > 1.0  # the angles vary over the batch (uniform on the circle: std 1.8)
+    assert out.action is batch.action and out.reward is batch.reward
 
 
 def test_camera_link_axes_constant_matches_the_urdf(env):
@@ -215,8 +258,9 @@ def test_history_is_part_of_the_dataset_schema_and_checked_against_the_agent(tmp
     assert names[5] == "e_x@t-1" and names[-5:] == default_state_names(2)
     (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=dict(variant="uncalibrated", history=2))]))
     check_demo_settings(tmp_path, variant="uncalibrated", history=2)
-    with pytest.raises(ValueError, match="history 2 .demos. vs 0"):
-        check_demo_settings(tmp_path, variant="uncalibrated", history=0)
+    check_demo_settings(tmp_path, variant="uncalibrated", history=0)  # demo_buffer keeps the last step
+    with pytest.raises(ValueError, match="history 2 .demos. vs 3"):
+        check_demo_settings(tmp_path, variant="uncalibrated", history=3)
     (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=dict(variant="default"))]))
     check_demo_settings(tmp_path, variant="default", history=0)  # a log from before ``history``: 0
 

@@ -132,8 +132,8 @@ def expert_episodes(seeds: list[int], config: CollectConfig, num_envs: int = 1,
         from pipeline.distributed import connect, ray_episodes
 
         connect(ray_address, num_cpus=num_envs)
-        yield from ray_episodes(seeds, partial(make_demo_env, config), partial(make_dart_expert, noise=config.noise, probe_steps=config.probe_steps),
-                                _keep_frame, num_workers=num_envs)
+        expert = partial(make_dart_expert, noise=config.noise, probe_steps=config.probe_steps)
+        yield from ray_episodes(seeds, partial(make_demo_env, config), expert, _keep_frame, num_workers=num_envs)
         return
     env = make_demo_env(config, num_envs)
     try:

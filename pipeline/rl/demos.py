@@ -58,18 +58,21 @@ def transitions_from_frames(state: np.ndarray, action: np.ndarray, reward: np.nd
 def check_demo_settings(root: str | Path, **expected) -> None:
     """Refuse demos recorded with other data settings than ``expected`` (e.g. ``variant``, ``history``),
     as the dataset's run log (``collect_runs.json``) states them; a setting the log predates counts as
-    ``RECORDED_DEFAULTS``'s."""
+    ``RECORDED_DEFAULTS``'s. A longer recorded ``history`` is fine: ``demo_buffer(history=k)`` keeps
+    the last k + 1 steps of it."""
     path = Path(root) / RUNS_LOG
     runs = json.loads(path.read_text()) if path.is_file() else []
     recorded = next((run["settings"] for run in reversed(runs) if "settings" in run), None)
     if recorded is None:
         return
-    wrong = {k: (recorded.get(k, RECORDED_DEFAULTS.get(k)), v) for k, v in expected.items()
-             if recorded.get(k, RECORDED_DEFAULTS.get(k)) != v}
+    have = {k: recorded.get(k, RECORDED_DEFAULTS.get(k)) for k in expected}
+    wrong = {k: (have[k], v) for k, v in expected.items()
+             if (have[k] < v if k == "history" else have[k] != v)}
     if wrong:
         raise ValueError(f"the demos at {root} were recorded with other settings than this agent's: "
                          + ", ".join(f"{k} {old!r} (demos) vs {new!r} (agent)" for k, (old, new) in wrong.items())
-                         + "; record demos with the same --variant/--history (collect_demos.py) or train with theirs")
+                         + "; record demos with the same --variant and at least this --history (collect_demos.py), "
+                         "or train with theirs")
 
 
 def demo_buffer(root: str | Path, repo_id: str | None = None, capacity: int | None = None,

@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from pipeline.rl.augment import image_error_pairs, rotate_image_errors
 from pipeline.rl.buffer import Batch
 from pipeline.rl.rest_point import at_goal_at_rest
 
@@ -93,6 +94,10 @@ class SACConfig:
     """Weight of the ``precision`` term (reward units at the threshold)."""
     e_thresh: float = 0.1
     """Success threshold on ||e|| (normalised); the training loop sets it from the task's E_THRESH."""
+    mount_rotation_augment: bool = False
+    """Turn the image errors of every sampled transition (BC, critic and actor batches) by a random
+    angle about the image centre, as a random camera mount would (``pipeline.rl.augment``; for the
+    uncalibrated variants, where psi is unknown; off: batches as sampled)."""
     seed: int = 0
     """Network initialisation and sampling seed; the training loop sets it from --seed."""
 
@@ -160,6 +165,7 @@ class SACAgent:
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.counters = {"bc_steps": 0, "critic_pretrain_steps": 0, "updates": 0, "critic_updates": 0}
+        self.rotated_pairs = image_error_pairs(cfg.error_dims, cfg.action_dim) if cfg.mount_rotation_augment else None
 
     @property
     def alpha(self) -> float:
@@ -245,11 +251,18 @@ class SACAgent:
         self.counters["critic_updates"] += 1
         return loss
 
+    def sample(self, sampler: Sampler) -> Batch:
+        """One training batch from ``sampler`` (mount-rotation augmented with ``mount_rotation_augment``)."""
+        batch = sampler.sample(self.cfg.batch_size, self.generator)
+        if self.rotated_pairs is None:
+            return batch
+        return rotate_image_errors(batch, self.rotated_pairs, self.generator)
+
     def update(self, sampler: Sampler) -> dict[str, float]:
         """One SAC step: ``utd_ratio`` critic updates on fresh batches, then one actor and one
         temperature update on the last batch. Returns the losses and alpha."""
         for _ in range(self.cfg.utd_ratio):
-            batch = sampler.sample(self.cfg.batch_size, self.generator)
+            batch = self.sample(sampler)
             critic_loss = self._critic_update(batch)
         info = {"critic_loss": critic_loss}
         self.counters["updates"] += 1
@@ -267,7 +280,7 @@ class SACAgent:
         starts without BC-scaled moments). Returns the final BC loss."""
         optimizer = torch.optim.Adam(self.actor.parameters(), lr=self.cfg.lr)
         for _ in range(self.cfg.bc_steps):
-            batch = demos.sample(self.cfg.batch_size, self.generator)
+            batch = self.sample(demos)
             loss = self._step(optimizer, self.bc_loss(batch.obs, batch.action))
             self.counters["bc_steps"] += 1
         return loss
@@ -276,7 +289,7 @@ class SACAgent:
         """``critic_pretrain_steps`` critic updates on demo transitions, actor and alpha frozen.
         Returns the final critic loss."""
         for _ in range(self.cfg.critic_pretrain_steps):
-            loss = self._critic_update(demos.sample(self.cfg.batch_size, self.generator))
+            loss = self._critic_update(self.sample(demos))
             self.counters["critic_pretrain_steps"] += 1
         return loss
 

@@ -26,7 +26,7 @@ import csv
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -51,6 +51,16 @@ EVAL_LOG = "eval.csv"
 RESUMABLE = ("online_episodes", "final_eval_episodes")
 """Settings a resumed run may change (they extend the run or size its final evaluation)."""
 Agent = Literal["state", "pixels"]
+
+
+def sac_config_for_env(sac: SACConfig, env, history: int, **overrides) -> SACConfig:
+    """``sac`` with the sizes, state layout and success threshold of the servo ``env`` (a
+    ``make_servo_env`` env stacking ``history`` past steps), then ``overrides``."""
+    action_dim = env.unwrapped.single_action_space.shape[0]
+    error_dims, previous_action_dims = state_layout(action_dim, history)
+    return replace(sac, obs_dim=env.single_state_space.shape[0], action_dim=action_dim,
+                   e_thresh=env.unwrapped.E_THRESH, error_dims=error_dims,
+                   previous_action_dims=previous_action_dims, **overrides)
 
 
 class CheckpointError(RuntimeError):
@@ -210,14 +220,11 @@ def train(cfg: TrainConfig) -> dict:
                       image_size=cfg.pixels.image_size, observation="pixels" if pixels else "matcher", **horizon)
     env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
     eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
-    state_dim, action_dim = env.single_state_space.shape[0], env.unwrapped.single_action_space.shape[0]
-    error_dims, previous_action_dims = state_layout(action_dim, cfg.history)  # matcher state (pixels: no goal-rest)
-    sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": cfg.seed,
-                           "obs_dim": state_dim + (cfg.pixels.feature_dim if pixels else 0),
-                           "e_thresh": env.unwrapped.E_THRESH, "action_dim": action_dim,
-                           "error_dims": error_dims, "previous_action_dims": previous_action_dims,
-                           **({"bc_weight": cfg.warmstart.td3_bc_weight,
-                               "goal_rest_weight": cfg.warmstart.goal_rest_weight} if cfg.bc_warmstart else {})})
+    sac_cfg = sac_config_for_env(cfg.sac, env, cfg.history, seed=cfg.seed,
+                                 **({"bc_weight": cfg.warmstart.td3_bc_weight,
+                                     "goal_rest_weight": cfg.warmstart.goal_rest_weight} if cfg.bc_warmstart else {}))
+    if pixels:
+        sac_cfg = replace(sac_cfg, obs_dim=sac_cfg.obs_dim + cfg.pixels.feature_dim)
     agent_class = PixelSACAgent if pixels else SACAgent
     if state is not None:
         agent = agent_class.from_state_dict(state["agent"])
@@ -230,7 +237,7 @@ def train(cfg: TrainConfig) -> dict:
         generator.set_state(state["generator"])
     else:
         agent = PixelSACAgent(sac_cfg, cfg.pixels) if pixels else SACAgent(sac_cfg)
-        online = ReplayBuffer(cfg.buffer_capacity, state_dim, sac_cfg.action_dim,
+        online = ReplayBuffer(cfg.buffer_capacity, env.single_state_space.shape[0], sac_cfg.action_dim,
                               image_shape=env.observation_space["pixels"].shape[-3:] if pixels else None)
         logs = dict(episodes=[], evals=[], env_steps=0, warmstart={})
         generator = torch.Generator().manual_seed(cfg.seed)
@@ -238,10 +245,11 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.bc_warmstart:
         from pipeline.rl.demos import check_demo_settings, demo_buffer  # imports lerobot: only when needed
         check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history)
-        demos = demo_buffer(cfg.demos)  # executed actions: consistent (s, a, s') for the critic
+        # executed actions: consistent (s, a, s') for the critic; BC learns the clean expert labels
+        demos = demo_buffer(cfg.demos, history=cfg.history)
         if not logs["warmstart"]:
             t0 = time.perf_counter()
-            bc_loss = agent.pretrain_actor(demo_buffer(cfg.demos, actions="recorded"))  # clean expert labels
+            bc_loss = agent.pretrain_actor(demo_buffer(cfg.demos, actions="recorded", history=cfg.history))
             critic_loss = agent.pretrain_critic(demos)
             logs["warmstart"] = dict(demo_transitions=len(demos), bc_loss=bc_loss, critic_loss=critic_loss,
                                      seconds=round(time.perf_counter() - t0, 1))
