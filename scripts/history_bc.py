@@ -3,6 +3,7 @@
     python scripts/collect_demos.py --variant uncalibrated --history 6 --noise 0.3 --episodes 50 --root D
     python scripts/history_bc.py --demos D --histories 0 1 3 6 --episodes 50 --out reports/history_bc
     python scripts/history_bc.py --demos D --histories 1 2 4 --mount-rotation-augment   # psi-augmented BC
+    python scripts/history_bc.py --demos D --histories 1 2 4 --holdout 0.2 --episodes 0  # offline fit only
 
 The demos must have been recorded with a history >= max(k); for each k the policy state is the last
 k + 1 per-step states of the recorded one (``demo_buffer(history=k)``), so every k sees the same
@@ -40,11 +41,15 @@ class HistoryBCArgs:
     variant: Variant = "uncalibrated"
     """Task variant of the demos and the evaluation."""
     episodes: int = 50
-    """Held-out evaluation episodes per k (seeds from EVAL_SEED_OFFSET)."""
+    """Held-out evaluation episodes per k (seeds from EVAL_SEED_OFFSET; 0: no evaluation)."""
     bc_steps: int = 2000
     """BC steps (batch 256)."""
     seed: int = 0
     """Seed of the networks and the BC batches."""
+    holdout: float = 0.0
+    """Also fit BC on the first 1 - holdout of the demo transitions (whole episodes in recorded order,
+    but the one cut) and report the MSE of tanh(mu) to the clean labels on the rest
+    (``heldout_mse``, ``train_mse``): how well the state generalises, without an env. 0: off."""
     mount_rotation_augment: bool = False
     """Turn each BC batch's image errors by random angles (``SACConfig.mount_rotation_augment``)."""
     out: Path = Path("reports/history_bc")
@@ -53,6 +58,22 @@ class HistoryBCArgs:
     """Torch CPU threads."""
     verbose: bool = False
     """Let third-party warnings and logs through."""
+
+
+def heldout_fit(sac: SACConfig, demos, holdout: float) -> dict:
+    """BC of a fresh agent on the first 1 - ``holdout`` of ``demos``; its MSE there and on the rest."""
+    if not 0 < holdout < 1:
+        raise SystemExit(f"history_bc: --holdout must be in (0, 1), got {holdout}")
+    cut = int(len(demos) * (1 - holdout))
+    train, heldout = demos.rows(slice(0, cut)), demos.rows(slice(cut, None))
+    agent = SACAgent(sac)
+    agent.pretrain_actor(train)
+
+    def mse(buffer) -> float:
+        with torch.no_grad():
+            return round(float(((torch.tanh(agent.actor(buffer.obs[:len(buffer)])[0])
+                                 - buffer.action[:len(buffer)]) ** 2).mean()), 4)
+    return dict(train_mse=mse(train), heldout_mse=mse(heldout), heldout_transitions=len(heldout))
 
 
 def main(argv=None) -> dict:
@@ -65,15 +86,19 @@ def main(argv=None) -> dict:
         demos = demo_buffer(args.demos, actions="recorded", history=k)
         env = make_servo_env(variant=args.variant, history=k)
         try:
-            agent = SACAgent(sac_config_for_env(SACConfig(), env, k, bc_steps=args.bc_steps, seed=args.seed,
-                                                mount_rotation_augment=args.mount_rotation_augment))
+            sac = sac_config_for_env(SACConfig(), env, k, bc_steps=args.bc_steps, seed=args.seed,
+                                     mount_rotation_augment=args.mount_rotation_augment)
+            offline = heldout_fit(sac, demos, args.holdout) if args.holdout > 0 else {}
+            agent = SACAgent(sac)
             bc_loss = agent.pretrain_actor(demos)
-            summary, episodes = evaluate(env, agent_policy(agent), args.episodes, EVAL_SEED_OFFSET, desc=f"k={k}")
+            if args.episodes > 0:
+                summary, episodes = evaluate(env, agent_policy(agent), args.episodes, EVAL_SEED_OFFSET, desc=f"k={k}")
         finally:
             env.close()
         agent.save(args.out / f"agent_bc_k{k}.pt")
-        results[f"k={k}"] = dict(history=k, demo_transitions=len(demos), bc_loss=bc_loss, **summary)
-        if args.variant in UNCALIBRATED_VARIANTS:
+        results[f"k={k}"] = dict(history=k, demo_transitions=len(demos), bc_loss=bc_loss, **offline,
+                                 **(summary if args.episodes > 0 else {}))
+        if args.variant in UNCALIBRATED_VARIANTS and args.episodes > 0:
             bins[f"BC k={k}"] = by_psi(episodes)
         print(json.dumps(results[f"k={k}"]))
     (args.out / "results.json").write_text(json.dumps(results, indent=2))

@@ -273,6 +273,9 @@ def test_demo_buffer_reads_a_lerobot_dataset(tmp_path):
     assert buffer.terminated.tolist() == [0, 0, 0, 1, 0, 0]
     assert buffer.action[:, 0].tolist() == [1, 2, 3, 3, 11, 12]  # executed: a(t-1) of s(t+1)
     assert demo_buffer(root, actions="recorded").action[:, 0].tolist() == [0, 1, 2, 3, 0, 1]
+    heldout = buffer.rows(slice(4, None))  # history_bc.py --holdout: the later episodes
+    assert heldout.is_demo and heldout.obs[:, 0].tolist() == [10, 11] and heldout.next_obs[:, 0].tolist() == [11, 12]
+    assert buffer.rows(slice(0, 4)).terminated.tolist() == [0, 0, 0, 1]
 
 
 # ---------------------------------------------------------------------- RL sanity on a point mass

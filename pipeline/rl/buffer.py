@@ -57,6 +57,13 @@ class ReplayBuffer:
         buffer.add_batch(obs, action, reward, next_obs, terminated)
         return buffer
 
+    def rows(self, index: slice) -> "ReplayBuffer":
+        """A new buffer (same demo flag) holding the state transitions ``index`` of this one, in order."""
+        if self.image_shape is not None:
+            raise ValueError("rows: a buffer with images is not sliced (nothing needs it)")
+        return ReplayBuffer.from_arrays(*(getattr(self, name)[:self.size][index] for name in self.FIELDS),
+                                        is_demo=self.is_demo)
+
     @property
     def fields(self) -> tuple[str, ...]:
         return self.FIELDS + (self.IMAGE_FIELDS if self.image_shape is not None else ())
