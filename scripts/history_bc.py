@@ -52,6 +52,8 @@ class HistoryBCArgs:
     (``heldout_mse``, ``train_mse``): how well the state generalises, without an env. 0: off."""
     mount_rotation_augment: bool = False
     """Turn each BC batch's image errors by random angles (``SACConfig.mount_rotation_augment``)."""
+    mount_features: bool = False
+    """Give the actor the mount identified from the history (``SACConfig.mount_features``; k >= 1)."""
     out: Path = Path("reports/history_bc")
     """Output directory."""
     threads: int = 1
@@ -87,7 +89,8 @@ def main(argv=None) -> dict:
         env = make_servo_env(variant=args.variant, history=k)
         try:
             sac = sac_config_for_env(SACConfig(), env, k, bc_steps=args.bc_steps, seed=args.seed,
-                                     mount_rotation_augment=args.mount_rotation_augment)
+                                     mount_rotation_augment=args.mount_rotation_augment,
+                                     mount_features=args.mount_features)
             offline = heldout_fit(sac, demos, args.holdout) if args.holdout > 0 else {}
             agent = SACAgent(sac)
             bc_loss = agent.pretrain_actor(demos)

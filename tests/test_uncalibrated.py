@@ -11,6 +11,8 @@ from pipeline.expert import MinkExpert
 from pipeline.perception.servo_state import state_layout
 from pipeline.rl.augment import image_error_pairs, rotate_image_errors
 from pipeline.rl.buffer import Batch
+from pipeline.rl.mount_features import MountFeatures
+from pipeline.rl.sac import SACAgent, SACConfig
 from pipeline.perception.servo_state import ServoStateWrapper, current_step_state
 from tasks import ENV_ID
 from tasks.ur5e import CAMERA_MOUNT_LINK, CAMERA_OPTICAL_LINK, OPTICAL_TO_CAMERA_LINK
@@ -144,6 +146,29 @@ def test_mount_rotation_augmentation_turns_every_stacked_error_of_s_and_next_s_b
         torch.testing.assert_close(t, turn[0], atol=1e-4, rtol=0)
     assert float(turn[0].std()) > 1.0  # the angles vary over the batch (uniform on the circle: std 1.8)
     assert out.action is batch.action and out.reward is batch.reward
+
+
+def test_mount_features_recover_the_similarity_gain_of_a_lagging_plant():
+    """On the plant e(t+1) = e(t) + m (2 a(t) + a(t-1)) / 3 (complex; the arm's lag) a k = 3 history
+    gives back m and u = e / m exactly; a history of copies of s(0) (a reset) gives all zeros."""
+    m = 0.03 * np.exp(1j * np.radians(130.0))
+    e, actions, steps = [0.2 - 0.1j], [0j, 0.8 + 0.3j, -0.5 + 0.9j, 0.7 - 0.6j], []
+    for t in range(1, 4):
+        e.append(e[-1] + m * (2 * actions[t] + actions[t - 1]) / 3)
+    for t in range(4):  # step t: (e_x, e_y, gamma, a_x(t-1), a_y(t-1)), with a(t-1) = actions[t]
+        steps += [e[t].real, e[t].imag, 0.9, actions[t].real, actions[t].imag]
+    error_dims, action_dims = state_layout(2, history=3)
+    features = MountFeatures(error_dims, action_dims, 2)
+    out = features(torch.tensor([steps], dtype=torch.float64))[0, 20:].numpy()
+    u = e[3] / m
+    np.testing.assert_allclose(out, [10 * m.real, 10 * m.imag, u.real / 10, u.imag / 10, 1.0], atol=1e-9)
+    reset = torch.tensor([[0.2, -0.1, 0.9, 0.0, 0.0] * 4], dtype=torch.float64)
+    np.testing.assert_array_equal(features(reset)[0, 20:].numpy(), np.zeros(5))
+    agent = SACAgent(SACConfig(obs_dim=20, error_dims=error_dims, previous_action_dims=action_dims,
+                               mount_features=True))
+    assert agent.act(np.asarray([steps], np.float32), deterministic=True).shape == (1, 2)
+    with pytest.raises(ValueError, match="need a history"):
+        MountFeatures(*state_layout(2, history=0), 2)
 
 
 def test_camera_link_axes_constant_matches_the_urdf(env):

@@ -36,6 +36,7 @@ from torch import Tensor, nn
 
 from pipeline.rl.augment import image_error_pairs, rotate_image_errors
 from pipeline.rl.buffer import Batch
+from pipeline.rl.mount_features import NUM_FEATURES as NUM_MOUNT_FEATURES, MountFeatures
 from pipeline.rl.rest_point import at_goal_at_rest
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -94,6 +95,9 @@ class SACConfig:
     """Weight of the ``precision`` term (reward units at the threshold)."""
     e_thresh: float = 0.1
     """Success threshold on ||e|| (normalised); the training loop sets it from the task's E_THRESH."""
+    mount_features: bool = False
+    """Feed actor and critics the state plus the mount identified in closed form from its history
+    (``pipeline.rl.mount_features``; needs a history >= 1; uncalibrated variants; off: the state only)."""
     mount_rotation_augment: bool = False
     """Turn the image errors of every sampled transition (BC, critic and actor batches) by a random
     angle about the image centre, as a random camera mount would (``pipeline.rl.augment``; for the
@@ -114,26 +118,35 @@ def mlp(in_dim: int, out_dim: int, hidden_dim: int, layer_norm: bool) -> nn.Sequ
     return nn.Sequential(*layers, nn.Linear(hidden_dim, out_dim))
 
 
+def input_features(cfg: SACConfig) -> tuple[nn.Module, int]:
+    """(the map from the state to the networks' input, its size): the state itself, or with
+    ``mount_features`` the state plus the mount features."""
+    if not cfg.mount_features:
+        return nn.Identity(), cfg.obs_dim
+    return MountFeatures(cfg.error_dims, cfg.previous_action_dims, cfg.action_dim), cfg.obs_dim + NUM_MOUNT_FEATURES
+
+
 class Actor(nn.Module):
     def __init__(self, cfg: SACConfig):
         super().__init__()
-        self.net = mlp(cfg.obs_dim, 2 * cfg.action_dim, cfg.hidden_dim, layer_norm=False)
+        self.features, in_dim = input_features(cfg)
+        self.net = mlp(in_dim, 2 * cfg.action_dim, cfg.hidden_dim, layer_norm=False)
 
     def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """Pre-tanh mean and log-std, the log-std squashed into [LOG_STD_MIN, LOG_STD_MAX]."""
-        mean, log_std = self.net(obs).chunk(2, dim=-1)
+        mean, log_std = self.net(self.features(obs)).chunk(2, dim=-1)
         return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
 
 
 class TwinCritic(nn.Module):
     def __init__(self, cfg: SACConfig):
         super().__init__()
-        self.qs = nn.ModuleList(mlp(cfg.obs_dim + cfg.action_dim, 1, cfg.hidden_dim, layer_norm=True)
-                                for _ in range(2))
+        self.features, in_dim = input_features(cfg)
+        self.qs = nn.ModuleList(mlp(in_dim + cfg.action_dim, 1, cfg.hidden_dim, layer_norm=True) for _ in range(2))
 
     def forward(self, obs: Tensor, action: Tensor) -> Tensor:
         """(2, B) Q-values."""
-        x = torch.cat([obs, action], dim=-1)
+        x = torch.cat([self.features(obs), action], dim=-1)
         return torch.stack([q(x).squeeze(-1) for q in self.qs])
 
 
