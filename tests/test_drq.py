@@ -117,6 +117,8 @@ def test_pixel_agent_checkpoint_round_trip_and_refusals(tmp_path):
                                               torch.zeros(4, 2), torch.zeros(4)))
     with pytest.raises(ValueError, match="reward 'precision' reads the matcher error"):
         PixelSACAgent(SACConfig(obs_dim=52, reward="precision"), PixelConfig())
+    with pytest.raises(ValueError, match="read the matcher errors"):
+        PixelSACAgent(SACConfig(obs_dim=52, mount_rotation_augment=True), PixelConfig())
     with pytest.raises(NotImplementedError, match="no warm start"):
         agent.pretrain_critic(buffer)
 
