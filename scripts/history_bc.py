@@ -14,12 +14,14 @@ per k, the last line being all of them.
 """
 
 import json
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import _runtime_env  # noqa: F401,E402  (before torch)
 
 import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
 import tyro  # noqa: E402
 
 from pipeline.evaluation import EVAL_SEED_OFFSET, agent_policy, by_psi, by_psi_table, evaluate  # noqa: E402
@@ -64,8 +66,6 @@ class HistoryBCArgs:
 
 def heldout_fit(sac: SACConfig, demos, holdout: float) -> dict:
     """BC of a fresh agent on the first 1 - ``holdout`` of ``demos``; its MSE there and on the rest."""
-    if not 0 < holdout < 1:
-        raise SystemExit(f"history_bc: --holdout must be in (0, 1), got {holdout}")
     cut = int(len(demos) * (1 - holdout))
     train, heldout = demos.rows(slice(0, cut)), demos.rows(slice(cut, None))
     agent = SACAgent(sac)
@@ -73,13 +73,19 @@ def heldout_fit(sac: SACConfig, demos, holdout: float) -> dict:
 
     def mse(buffer) -> float:
         with torch.no_grad():
-            return round(float(((torch.tanh(agent.actor(buffer.obs[:len(buffer)])[0])
-                                 - buffer.action[:len(buffer)]) ** 2).mean()), 4)
+            mean, _ = agent.actor(buffer.obs[:len(buffer)])
+            return round(F.mse_loss(torch.tanh(mean), buffer.action[:len(buffer)]).item(), 4)
     return dict(train_mse=mse(train), heldout_mse=mse(heldout), heldout_transitions=len(heldout))
 
 
 def main(argv=None) -> dict:
     args = tyro.cli(HistoryBCArgs, args=argv, description=__doc__)
+    if not 0 <= args.holdout < 1 or args.episodes < 0:
+        sys.exit(f"history_bc: --holdout must be in [0, 1) and --episodes >= 0, got {args.holdout}, {args.episodes}")
+    if not (args.demos / "meta" / "info.json").is_file():
+        sys.exit(f"history_bc: --demos {args.demos} is not a LeRobot dataset; record one with scripts/collect_demos.py")
+    if args.mount_features and min(args.histories) < 1:
+        sys.exit("history_bc: --mount-features reads the mount from a history: every --histories k must be >= 1")
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
@@ -95,7 +101,8 @@ def main(argv=None) -> dict:
             agent = SACAgent(sac)
             bc_loss = agent.pretrain_actor(demos)
             if args.episodes > 0:
-                summary, episodes = evaluate(env, agent_policy(agent), args.episodes, EVAL_SEED_OFFSET, desc=f"k={k}")
+                summary, episodes = evaluate(env, agent_policy(agent), args.episodes, EVAL_SEED_OFFSET,
+                                             desc=f"k={k}")
         finally:
             env.close()
         agent.save(args.out / f"agent_bc_k{k}.pt")

@@ -50,6 +50,10 @@ def parse_args(argv=None) -> TrainConfig:
          f"{out} already holds a run: pass --resume to continue it or choose another --out"),
         (args.resume and not (out / CHECKPOINT).exists(), f"--resume: no {CHECKPOINT} in {out}"),
         (args.bc_warmstart and args.agent == "pixels", "--agent pixels has no warm start: drop --bc-warmstart"),
+        (args.sac.mount_features and args.history < 1,
+         "--sac.mount-features reads the camera mount from a history: pass --history 1 or more (4 is measured)"),
+        (args.agent == "pixels" and (args.sac.mount_features or args.sac.mount_rotation_augment),
+         "--agent pixels has no matcher state: drop --sac.mount-features / --sac.mount-rotation-augment"),
         (args.bc_warmstart and (args.demos is None or not (args.demos / "meta" / "info.json").is_file()),
          f"--demos {args.demos} is not a LeRobot dataset; record one with scripts/collect_demos.py"),
     ) if failed]

@@ -5,9 +5,10 @@ e = (e_x, e_y) (normalised image coordinates about the image centre, x right, y 
 changes nothing else a transition holds: the action is a flange-frame velocity, the score gamma and
 the reward (a function of ||e||) are invariant. So a transition recorded under mount psi, with the
 errors of every stacked step of s and s' turned by one theta (counter-clockwise in the x-right,
-y-down image: (x, y) -> (x cos - y sin, x sin + y cos)), is a transition under mount psi - theta. Sampling theta ~ U(-pi, pi) per transition makes each demo and online transition stand
-for every psi: a policy can no longer fit the mounts of its few episodes and has to read the mount
-from the (e, a) history. Exact up to the mount's tilt (<= 3 deg) and the matcher's goal offset s*.
+y-down image: (x, y) -> (x cos - y sin, x sin + y cos)), is a transition under mount psi - theta.
+Sampling theta ~ U(-pi, pi) per transition makes each demo and online transition stand for every
+psi: a policy can no longer fit the mounts of its few episodes and has to read the mount from the
+(e, a) history. Exact up to the mount's tilt (<= 3 deg) and the matcher's goal offset s*.
 """
 
 import math
@@ -19,8 +20,9 @@ from pipeline.rl.buffer import Batch
 
 
 def image_error_pairs(error_dims: tuple[int, ...], action_dim: int) -> Tensor:
-    """(steps, 2) state indices of (e_x, e_y) of every stacked step; ``error_dims`` holds
-    ``action_dim`` entries per step, (e_x, e_y[, e_s]) (``servo_state.state_layout``)."""
+    """(steps, 2) state indices of the x and y entries of every stacked step: (e_x, e_y) from
+    ``error_dims`` = (e_x, e_y[, e_s]) per step, or (a_x, a_y) from ``previous_action_dims``; both
+    hold ``action_dim`` entries per step (``servo_state.state_layout``)."""
     if len(error_dims) % action_dim:
         raise ValueError(f"error_dims {error_dims} must hold {action_dim} entries per stacked step")
     return torch.tensor([error_dims[i:i + 2] for i in range(0, len(error_dims), action_dim)])

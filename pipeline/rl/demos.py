@@ -30,6 +30,8 @@ from pipeline.rl.buffer import ReplayBuffer
 
 RECORDED_DEFAULTS = dict(variant="default", history=0)
 """What a dataset whose run log predates a setting was recorded with."""
+AT_LEAST = ("history",)
+"""Settings whose recorded value may exceed the agent's (``demo_buffer(history=k)`` keeps the last k + 1 steps)."""
 
 COLUMNS = ("observation.state", "action", "next.reward", "next.done", "episode_index", "frame_index")
 Actions = Literal["executed", "recorded"]
@@ -66,8 +68,7 @@ def check_demo_settings(root: str | Path, **expected) -> None:
     if recorded is None:
         return
     have = {k: recorded.get(k, RECORDED_DEFAULTS.get(k)) for k in expected}
-    wrong = {k: (have[k], v) for k, v in expected.items()
-             if (have[k] < v if k == "history" else have[k] != v)}
+    wrong = {k: (have[k], v) for k, v in expected.items() if (have[k] < v if k in AT_LEAST else have[k] != v)}
     if wrong:
         raise ValueError(f"the demos at {root} were recorded with other settings than this agent's: "
                          + ", ".join(f"{k} {old!r} (demos) vs {new!r} (agent)" for k, (old, new) in wrong.items())

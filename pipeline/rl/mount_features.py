@@ -20,6 +20,8 @@ to ~unit size (m ~ 0.03 per action unit at the nominal depth).
 import torch
 from torch import Tensor, nn
 
+from pipeline.rl.augment import image_error_pairs
+
 MIN_ACTION = 0.2
 """Smallest |a_eff| (normalised) whose step enters the estimate (below it de is matcher noise)."""
 MAX_U = 20.0
@@ -35,10 +37,8 @@ class MountFeatures(nn.Module):
         steps = len(error_dims) // action_dim
         if steps < 2 or len(previous_action_dims) != steps * action_dim:
             raise ValueError(f"mount features need a history (>= 2 stacked steps), got error_dims {error_dims}")
-        def xy(dims):  # (steps, 2): the x and y entries of every stacked step
-            return torch.tensor([dims[j * action_dim:j * action_dim + 2] for j in range(steps)])
-        self.register_buffer("e_index", xy(error_dims))
-        self.register_buffer("a_index", xy(previous_action_dims))
+        self.register_buffer("e_index", image_error_pairs(error_dims, action_dim))  # (steps, 2): x, y per step
+        self.register_buffer("a_index", image_error_pairs(previous_action_dims, action_dim))
 
     def forward(self, state: Tensor) -> Tensor:
         e = torch.complex(state[:, self.e_index[:, 0]], state[:, self.e_index[:, 1]])        # (B, steps), oldest first
