@@ -28,7 +28,7 @@ from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
 import tasks
 from pipeline.perception import DEFAULT_MATCHER, SCALE_MATCHER
-from pipeline.perception.servo_state import ServoStateWrapper
+from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, ServoStateWrapper
 from pipeline.pixel_state import PixelStateWrapper
 from tasks.visual_servo import CONTROL_MODES
 
@@ -45,7 +45,7 @@ def default_matcher(variant: str = "default", control_mode: str | None = None) -
 def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_envs: int = 1,
                    sim_backend: str = "physx_cpu", num_distractors: int = 4, reward_source: str = "true",
                    obs_mode: str = "rgb", matcher_device: str | None = None, observation: str = "matcher",
-                   image_size: int = 64, history: int = 0, **task_kwargs):
+                   image_size: int = 64, history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE, **task_kwargs):
     """The servo task with the matcher state, or with pixels (see the module docstring).
 
     Args:
@@ -60,6 +60,7 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
             ``matcher`` is then unused).
         image_size: side of the downsampled images with ``observation="pixels"``.
         history: past per-step states stacked into ``obs["state"]`` (``ServoStateWrapper``; 0: s(t) alone).
+        scale_source: where the 3-axis state's e_s comes from (``servo_state.SCALE_SOURCES``).
     """
     if observation not in OBSERVATIONS:
         raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
@@ -73,7 +74,8 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
         raise ValueError(f"sim_backend must be one of {SIM_BACKENDS}, got {sim_backend!r}")
     matcher = matcher or default_matcher(variant, task_kwargs.get("control_mode"))
     kwargs = dict(matcher=matcher, variant=variant, num_distractors=num_distractors, reward_source=reward_source,
-                  obs_mode=obs_mode, observation=observation, image_size=image_size, history=history, **task_kwargs)
+                  obs_mode=obs_mode, observation=observation, image_size=image_size, history=history,
+                  scale_source=scale_source, **task_kwargs)
     if sim_backend == "physx_cpu" and num_envs > 1:
         return CPUProcessVectorEnv(num_envs, **kwargs)
     device = matcher_device or ("cuda" if sim_backend == "physx_cuda" else None)
@@ -81,14 +83,15 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
 
 
 def _wrapped_task(matcher: str, reward_source: str, matcher_device: str | None = None, observation: str = "matcher",
-                  image_size: int = 64, history: int = 0, **task_kwargs):
+                  image_size: int = 64, history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE, **task_kwargs):
     from pipeline.perception import make_matcher
 
     env = gym.make(tasks.ENV_ID, **task_kwargs)
     if observation == "pixels":
         return PixelStateWrapper(env, image_size)
     deep = {"device": matcher_device} if matcher_device and matcher.startswith(("cnn_", "hncc_")) else {}
-    return ServoStateWrapper(env, matcher=make_matcher(matcher, **deep), reward_source=reward_source, history=history)
+    return ServoStateWrapper(env, matcher=make_matcher(matcher, **deep), reward_source=reward_source, history=history,
+                             scale_source=scale_source)
 
 
 class _UnbatchedServoEnv(CPUGymWrapper):

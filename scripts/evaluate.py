@@ -36,6 +36,7 @@ from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_t
                                  evaluate, evaluate_on_ray, final_error_comparison, final_error_table,
                                  make_controller, markdown_table)
 from pipeline.perception import MatcherName  # noqa: E402
+from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, SCALE_SOURCES  # noqa: E402
 from pipeline.distributed import with_ray_default  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
 from pipeline.viz import pick_frames, save_psi_plot, save_servo_strip  # noqa: E402
@@ -61,6 +62,9 @@ class EvalArgs:
     """Task variant."""
     history: int = 0
     """Past per-step states stacked into the policy state (must match the checkpoint's training)."""
+    scale_source: Literal[SCALE_SOURCES] = DEFAULT_SCALE_SOURCE
+    """Where the 3-axis state's scale error comes from: the goal-image registration or the matcher's
+    own scale estimate (must match the checkpoint's training)."""
     by_psi: bool = False
     """Also bin the episodes by the camera mount's |psi| (variants uncalibrated and hard)."""
     num_envs: int = 1
@@ -117,7 +121,8 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
-    make_env = partial(make_servo_env, args.matcher, variant=args.variant, history=args.history)
+    make_env = partial(make_servo_env, args.matcher, variant=args.variant, history=args.history,
+                       scale_source=args.scale_source)
     if args.ray is not None:
         from pipeline.distributed import connect
 

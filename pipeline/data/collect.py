@@ -19,6 +19,7 @@ from pipeline.data.schema import environment_state_from_obs, wrist_image_from_ob
 from pipeline.expert import MinkExpert, inject_noise
 from pipeline.perception import MatcherName
 from pipeline.rollout import Episode, Step, run_episodes
+from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE
 from pipeline.servo_env import default_matcher, make_servo_env
 from tasks import Variant
 from tasks.visual_servo import CONTROL_MODES
@@ -57,8 +58,9 @@ class CollectConfig:
     def data_settings(self) -> dict:
         """The settings that define what a recorded frame means (all of them): a resumed collection
         must use the dataset's (``DemoWriter(settings=...)``)."""
-        return asdict(self) | dict(matcher=self.matcher or default_matcher(self.variant, self.control_mode),
-                                   control_mode=self.control_mode or CONTROL_MODES[self.variant])
+        settings = asdict(self) | dict(matcher=self.matcher or default_matcher(self.variant, self.control_mode),
+                                       control_mode=self.control_mode or CONTROL_MODES[self.variant])
+        return settings | (dict(scale_source=DEFAULT_SCALE_SOURCE) if self.num_axes == 3 else {})
 
 
 PROBE_ACTION = 1.0

@@ -20,8 +20,11 @@ error, after gamma: s(t) = (e_x, e_y, gamma, e_s, a(t-1)) with
                                          goal image; e_s < 0: the target looks smaller than at the
                                          goal, i.e. the camera is farther away
 
-which needs a matcher that estimates scale (``estimates_scale``, e.g. ``hncc_mobilenet_v2``). The
-2-axis state is unchanged.
+which needs a matcher that estimates scale (``estimates_scale``, e.g. ``hncc_mobilenet_v2``). Where
+sigma comes from is ``scale_source``: ``"goal_registration"`` (the default) registers the wrist image
+on the goal image about the matched centres (``goal_registration.GoalRegistration``: then sigma* = 1,
+and e_s is the matcher's where the registration cannot be made, the target near the image border);
+``"matcher"`` takes the matcher's own scale estimate. The 2-axis state is unchanged.
 
 **History** (``history=k``, default 0): ``obs["state"]`` stacks the last k+1 per-step states, oldest
 first, s(t-k), ..., s(t-1), s(t) (so the current one, with a(t-1) last, stays at the end); right after
@@ -39,11 +42,15 @@ import numpy as np
 import torch
 
 from pipeline.perception import DEFAULT_MATCHER, TemplateMatcher, make_matcher
+from pipeline.perception.goal_registration import GoalRegistration
 
 HALF_IMAGE_PX = 128.0
 SCALE_ACTION_DIM = 3
 """Action size (v_x, v_y, v_z) at which the state gains the scale error e_s."""
 REWARD_SOURCES = ("true", "matcher")
+SCALE_SOURCES = ("goal_registration", "matcher")
+"""Where e_s's sigma comes from (3-axis actions): the goal-image registration or the matcher's estimate."""
+DEFAULT_SCALE_SOURCE = "goal_registration"
 
 
 def state_layout(action_dim: int, history: int = 0) -> tuple[tuple[int, ...], tuple[int, ...]]:
@@ -73,10 +80,12 @@ class ServoStateWrapper(gym.Wrapper):
     """Adds the matcher-based policy state to the (batched, torch) ``UR5eVisualServo-v1`` obs."""
 
     def __init__(self, env: gym.Env, matcher: TemplateMatcher | str = DEFAULT_MATCHER, reward_source: str = "true",
-                 history: int = 0):
+                 history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE):
         super().__init__(env)
         if reward_source not in REWARD_SOURCES:
             raise ValueError(f"reward_source must be one of {REWARD_SOURCES}, got {reward_source!r}")
+        if scale_source not in SCALE_SOURCES:
+            raise ValueError(f"scale_source must be one of {SCALE_SOURCES}, got {scale_source!r}")
         if history < 0:
             raise ValueError(f"history must be >= 0 (past per-step states stacked into the state), got {history}")
         self.history = history
@@ -106,6 +115,8 @@ class ServoStateWrapper(gym.Wrapper):
         """s* in pixels of the wrist image, per env."""
         self.desired_log_scale = torch.zeros(self.num_envs, device=self.device)
         """log sigma* (the matched scale on the goal image), per env; used with a 3-axis action."""
+        self.registration = GoalRegistration() if self.with_scale and scale_source == "goal_registration" else None
+        self._goals = None
         self._log_scale_error = torch.zeros(self.num_envs, device=self.device)
         self._error = torch.zeros(self.num_envs, 2, device=self.device)
         self._previous_action = torch.zeros(self.num_envs, self.action_dim, device=self.device)
@@ -123,6 +134,8 @@ class ServoStateWrapper(gym.Wrapper):
         self.desired_feature = torch.where(reset[:, None], goal_match[:, :2], self.desired_feature)
         if self.with_scale:
             self.desired_log_scale = torch.where(reset, goal_match[:, 3].log(), self.desired_log_scale)
+            if self.registration is not None:
+                self._goals = self.registration.prepare(obs["extra"]["goal_image"])
             self._log_scale_error[reset] = 0
         self._error[reset] = 0
         self._previous_action[reset] = 0
@@ -153,8 +166,13 @@ class ServoStateWrapper(gym.Wrapper):
         score = torch.where(found, match[:, 2], 0.0)
         parts = [self._error, score[:, None]]
         if self.with_scale:
-            self._log_scale_error = torch.where(found, match[:, 3].log() - self.desired_log_scale,
-                                                self._log_scale_error)
+            log_scale_error = match[:, 3].log() - self.desired_log_scale
+            if self.registration is not None:
+                registered, _ = self.registration.log_scale(obs["sensor_data"]["wrist"]["rgb"], self._goals,
+                                                            match[:, :2], self.desired_feature)
+                registered = registered.to(self.device)
+                log_scale_error = torch.where(torch.isfinite(registered), registered, log_scale_error)
+            self._log_scale_error = torch.where(found, log_scale_error, self._log_scale_error)
             parts.append(self._log_scale_error[:, None])
         state = torch.cat([*parts, self._previous_action], -1).float()
         if self.history:

@@ -28,7 +28,7 @@ from pipeline.data.validate import RUNS_LOG
 from pipeline.perception.servo_state import step_state_size
 from pipeline.rl.buffer import ReplayBuffer
 
-RECORDED_DEFAULTS = dict(variant="default", history=0)
+RECORDED_DEFAULTS = dict(variant="default", history=0, scale_source="matcher")
 """What a dataset whose run log predates a setting was recorded with."""
 AT_LEAST = ("history",)
 """Settings whose recorded value may exceed the agent's (``demo_buffer(history=k)`` keeps the last k + 1 steps)."""
@@ -72,8 +72,9 @@ def check_demo_settings(root: str | Path, **expected) -> None:
     if wrong:
         raise ValueError(f"the demos at {root} were recorded with other settings than this agent's: "
                          + ", ".join(f"{k} {old!r} (demos) vs {new!r} (agent)" for k, (old, new) in wrong.items())
-                         + "; record demos with the same --variant and at least this --history (collect_demos.py), "
-                         "or train with theirs")
+                         + "; record demos with the same --variant and at least this --history (collect_demos.py; "
+                         "demos of a 3-axis variant recorded before the goal-image scale error must be recorded "
+                         "again), or train with theirs")
 
 
 def demo_buffer(root: str | Path, repo_id: str | None = None, capacity: int | None = None,

@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from pipeline.evaluation import EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate
 from pipeline.perception import MatcherName
-from pipeline.perception.servo_state import state_layout
+from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, state_layout
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
 from pipeline.rl.drq import PixelConfig, PixelSACAgent
 from pipeline.rl.sac import SACAgent, SACConfig
@@ -244,7 +244,8 @@ def train(cfg: TrainConfig) -> dict:
     sampler = online
     if cfg.bc_warmstart:
         from pipeline.rl.demos import check_demo_settings, demo_buffer  # imports lerobot: only when needed
-        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history)
+        scale = dict(scale_source=DEFAULT_SCALE_SOURCE) if sac_cfg.action_dim == SCALE_ACTION_DIM else {}
+        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history, **scale)
         # executed actions: consistent (s, a, s') for the critic; BC learns the clean expert labels
         demos = demo_buffer(cfg.demos, history=cfg.history)
         if not logs["warmstart"]:

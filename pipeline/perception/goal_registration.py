@@ -1,0 +1,109 @@
+"""The scale error e_s by registering the wrist image on the goal image (3-axis servo state).
+
+Why not the template alone: at the goal, 1 cm of camera height changes the target's image size by
+about 3.5 %, one pixel across the 32 px template. The hierarchical matcher's scale estimate (NCC
+peak over template scales) is good to about 0.07 in log sigma (2 cm) there, and flat within
++-1 cm of the goal (measured: docs/design.md, "Height from the goal image"). A window of the goal
+image several times the template's side measures the same ratio from many more pixels.
+
+Geometry: the camera only translates (tool-velocity control keeps its orientation) and looks
+straight down, so points of the table plane map between the goal image and the wrist image by a
+similarity without rotation, p = c + sigma (q - c*) in pixels, with c the matched target centre in
+the wrist image and c* its match in the goal image. sigma > 1: the scene looks larger than at the
+goal (the camera is lower); at the goal sigma = 1 whatever the target's height.
+
+Registration: both images are turned grey and downsampled; for every sigma on a log grid the goal
+image's window around c* is resampled by sigma into the wrist image's frame and compared with the
+wrist image around c by ``cv2.TM_CCOEFF_NORMED`` over shifts of up to ``shift_px``, which absorbs
+the match's own error and the parallax of the target's height; the best sigma is refined by a
+parabola through its neighbours' scores in log sigma. Lighting changes only gain and offset under
+NCC; clutter that is not in the goal image lowers the score but covers little of the window.
+"""
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class GoalRegistration:
+    """Registers wrist images on goal images by a scale about matched centres; see the module docstring.
+
+    half_window_px: half side of the compared window in full-resolution px (clipped to the wrist
+    image); downsample: factor applied to both images first; shift_px: search radius in
+    downsampled px; log_span: the log sigma grid covers +-log_span (0.4: sigma 0.67-1.49, the
+    realistic scenes' 0.69-1.43); steps_per_octave: grid steps per doubling of sigma;
+    min_half_window_px: below this (full-resolution px, the target near the image border) no
+    estimate is made (NaN); min_score: nor where the best NCC is below it (a wrong match, a flat
+    window)."""
+
+    half_window_px: int = 96
+    downsample: int = 2
+    shift_px: int = 2
+    log_span: float = 0.4
+    steps_per_octave: int = 16
+    min_half_window_px: int = 24
+    min_score: float = 0.3
+
+    @property
+    def log_scales(self) -> np.ndarray:
+        step = math.log(2) / self.steps_per_octave
+        count = int(self.log_span / step + 1e-9)
+        return np.arange(-count, count + 1) * step
+
+    def prepare(self, goal_images: torch.Tensor) -> list[np.ndarray]:
+        """(B, H, W, 3) uint8 goal images -> their grey, downsampled float32 copies (once per episode)."""
+        return [self._grey(image) for image in goal_images.cpu().numpy()]
+
+    def log_scale(self, images: torch.Tensor, goals: list[np.ndarray], centres: torch.Tensor,
+                  goal_centres: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """log sigma (B,) of each wrist image (B, H, W, 3) uint8 against its prepared goal, about the
+        matched centres (B, 2) and goal centres (B, 2) in full-resolution px (x right, y down), and
+        the registration's NCC score (B,); log sigma is NaN where the centre is lost or too near the
+        border or the score is below ``min_score``."""
+        log_sigma, score = np.full(len(goals), np.nan), np.full(len(goals), np.nan)
+        centres = (centres.cpu().double().numpy() + 0.5) / self.downsample - 0.5
+        goal_centres = (goal_centres.cpu().double().numpy() + 0.5) / self.downsample - 0.5
+        for k, image in enumerate(images.cpu().numpy()):
+            if np.isfinite(centres[k]).all() and np.isfinite(goal_centres[k]).all():
+                log_sigma[k], score[k] = self._register(self._grey(image), goals[k], centres[k], goal_centres[k])
+        return torch.from_numpy(log_sigma).float(), torch.from_numpy(score).float()
+
+    def _grey(self, image: np.ndarray) -> np.ndarray:
+        grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        if self.downsample == 1:
+            return grey
+        return cv2.resize(grey, None, fx=1 / self.downsample, fy=1 / self.downsample, interpolation=cv2.INTER_AREA)
+
+    def _register(self, image: np.ndarray, goal: np.ndarray, centre: np.ndarray,
+                  goal_centre: np.ndarray) -> tuple[float, float]:
+        r = self.shift_px
+        height, width = image.shape
+        x, y = int(round(centre[0])), int(round(centre[1]))
+        half = min(self.half_window_px // self.downsample, x - r, y - r, width - 1 - x - r, height - 1 - y - r)
+        if half < self.min_half_window_px / self.downsample:
+            return math.nan, math.nan
+        region = image[y - half - r:y + half + r + 1, x - half - r:x + half + r + 1]
+        side = 2 * half + 1
+        log_scales = self.log_scales
+        scores = np.empty(len(log_scales))
+        for j, log_sigma in enumerate(log_scales):
+            inverse = math.exp(-log_sigma)
+            # window pixel (u, v) <- goal pixel c* + ((u, v) - half) / sigma (centre at the rounded x, y)
+            to_goal = np.array([[inverse, 0, goal_centre[0] - (half + centre[0] - x) * inverse],
+                                [0, inverse, goal_centre[1] - (half + centre[1] - y) * inverse]], np.float32)
+            window = cv2.warpAffine(goal, to_goal, (side, side), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                    borderMode=cv2.BORDER_REFLECT)
+            scores[j] = cv2.matchTemplate(region, window, cv2.TM_CCOEFF_NORMED).max()
+        best = int(np.nan_to_num(scores, nan=-1.0).argmax())
+        if not scores[best] >= self.min_score:
+            return math.nan, float(scores[best])
+        shift = 0.0
+        if 0 < best < len(scores) - 1:
+            curvature = scores[best - 1] - 2 * scores[best] + scores[best + 1]
+            if curvature < 0:
+                shift = float(np.clip(0.5 * (scores[best - 1] - scores[best + 1]) / curvature, -0.5, 0.5))
+        return float(log_scales[best] + shift * (log_scales[1] - log_scales[0])), float(scores[best])
