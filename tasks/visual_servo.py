@@ -641,6 +641,32 @@ class UR5eVisualServoEnv(BaseEnv):
         """(num_envs, H, W, 3) uint8 wrist image of the current state (all envs are rendered)."""
         return self._get_obs_sensor_data()[WRIST_CAMERA_UID]["rgb"]
 
+    def views_above_goal(self, heights) -> torch.Tensor:
+        """(len(heights), num_envs, H, W, 3) uint8 wrist images from the goal's xy at each camera
+        height (m above the table), under the episode's lighting and with its clutter, as
+        benchmarks of the scale error need them (realistic scenes). The scene is moved rigidly so
+        that the target is under the home camera (as in the template phase, which is the same as
+        moving the camera there); scene and arm are put back afterwards (the arm at rest)."""
+        if not self.realistic_scene or self.uncalibrated:
+            raise ValueError("views_above_goal needs the 'realistic' variant (a textured table that moves with the "
+                             "layout, and a calibrated camera whose goal is straight above the target)")
+        actors = [*self.objects, *self.clutter, self.table]
+        saved = [actor.pose.raw_pose.clone() for actor in actors]
+        qpos = self.agent.robot.get_qpos().clone()
+        shift = torch.as_tensor(self._home_ground_xy(), device=self.device).float() - self.target.pose.p[:, :2]
+        for actor, pose in zip(actors, saved):
+            moved = pose.clone()
+            moved[:, :2] += shift
+            actor.set_pose(Pose.create(moved))
+        views = []
+        for height in heights:
+            self._set_robot(np.tile(camera_height_qpos(float(height)), (self.num_envs, 1)))
+            views.append(self._render_wrist_rgb().clone())
+        for actor, pose in zip(actors, saved):
+            actor.set_pose(Pose.create(pose))
+        self._set_robot(qpos.cpu().numpy())
+        return torch.stack(views)
+
     def _camera_pose(self) -> Pose:
         """World pose of the camera_optical frame (OpenCV convention), batched."""
         return self.agent.robot.links_map[CAMERA_OPTICAL_LINK].pose

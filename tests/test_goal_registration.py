@@ -1,11 +1,16 @@
 """The 3-axis state's scale error from registering the wrist image on the goal image."""
 
+import sys
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
 import torch
 
 from pipeline.perception.goal_registration import GoalRegistration
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 
 def textured_goal(seed: int = 0) -> np.ndarray:
@@ -54,36 +59,36 @@ def test_realistic_scale_error_follows_the_camera_height():
 
     import tasks
     from pipeline.perception import make_matcher
-    from tasks.ur5e import HOME_CAMERA_HEIGHT, camera_height_qpos
-    from tasks.visual_servo import Pose
+    from tasks.ur5e import HOME_CAMERA_HEIGHT
 
     env = gym.make(tasks.ENV_ID, variant="realistic", obs_mode="rgb")
-    task, index = env.unwrapped, torch.arange(1)
+    task = env.unwrapped
     matcher, registration = make_matcher("hncc_mobilenet_v2"), GoalRegistration()
     heights = HOME_CAMERA_HEIGHT + np.array([-0.02, -0.01, 0.0, 0.01, 0.02])
     errors = []
     for seed in range(6):
         obs, _ = env.reset(seed=seed)
-        # move the scene (objects, table, clutter) so that the target is under the home camera
-        xy = torch.stack([o.pose.p[:, :2] for o in task.objects], 1)
-        shift = torch.as_tensor(task._home_ground_xy(), dtype=torch.float32) - xy[:, 0]
-        task._place_objects(index, xy + shift[:, None], torch.stack([o.pose.q for o in task.objects], 1))
-        task._place_table(index, shift)
-        for item in task.clutter:
-            p = item.pose.p.clone()
-            p[:, :2] += shift
-            item.set_pose(Pose.create_from_pq(p, item.pose.q))
         goal = obs["extra"]["goal_image"]
         prepared = matcher.prepare(obs["extra"]["template"])
         goal_centre = matcher.match_batch(goal, prepared)[:, :2]
-        for h in heights:
-            task._set_robot(camera_height_qpos(float(h))[None])
-            view = task._render_wrist_rgb()
+        for h, view in zip(heights, task.views_above_goal(heights)):
             centre = matcher.match_batch(view, prepared)[:, :2]
             log_sigma, _ = registration.log_scale(view, registration.prepare(goal), centre, goal_centre)
             errors.append((float(log_sigma[0]), float(np.log(HOME_CAMERA_HEIGHT / h))))
+        after = task.get_obs()["sensor_data"]["wrist"]["rgb"]
+        assert torch.equal(after, obs["sensor_data"]["wrist"]["rgb"])  # the scene and arm were put back
     env.close()
     measured, true = np.array(errors).T
     assert np.mean(np.abs(measured - true) < 0.015) >= 0.8
     one_cm = np.abs(true) > 0.02
     assert np.all(np.sign(measured[one_cm]) == np.sign(true[one_cm]))
+
+
+def test_benchmark_scale_prints_both_sources_and_draws_the_plot(tmp_path):
+    import benchmark_scale
+
+    results = benchmark_scale.main(["--scenes", "1", "--offsets-cm", "-1", "0", "1", "--out", str(tmp_path)])
+    assert set(results["sources"]) == {"matcher", "goal_registration"}
+    registration = results["sources"]["goal_registration"]
+    assert registration["median_abs_error"] < 0.02 and set(registration["by_offset_cm"]) == {"-1.0", "+0.0", "+1.0"}
+    assert (tmp_path / "e_s_vs_height.png").stat().st_size > 0 and (tmp_path / "config.json").is_file()
