@@ -92,3 +92,16 @@ def test_benchmark_scale_prints_both_sources_and_draws_the_plot(tmp_path):
     registration = results["sources"]["goal_registration"]
     assert registration["median_abs_error"] < 0.02 and set(registration["by_offset_cm"]) == {"-1.0", "+0.0", "+1.0"}
     assert (tmp_path / "e_s_vs_height.png").stat().st_size > 0 and (tmp_path / "config.json").is_file()
+
+
+def test_demos_of_a_three_axis_variant_record_their_scale_source_and_old_ones_are_refused(tmp_path):
+    import json
+
+    from pipeline.data.collect import CollectConfig
+    from pipeline.rl.demos import check_demo_settings
+
+    assert CollectConfig(variant="realistic").data_settings()["scale_source"] == "goal_registration"
+    assert "scale_source" not in CollectConfig().data_settings()  # 2-axis states hold no e_s
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=dict(variant="realistic", history=0))]))
+    with pytest.raises(ValueError, match="scale_source 'matcher' .demos. vs 'goal_registration'.*recorded again"):
+        check_demo_settings(tmp_path, variant="realistic", history=0, scale_source="goal_registration")
