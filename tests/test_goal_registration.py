@@ -105,3 +105,15 @@ def test_demos_of_a_three_axis_variant_record_their_scale_source_and_old_ones_ar
     (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=dict(variant="realistic", history=0))]))
     with pytest.raises(ValueError, match="scale_source 'matcher' .demos. vs 'goal_registration'.*recorded again"):
         check_demo_settings(tmp_path, variant="realistic", history=0, scale_source="goal_registration")
+
+
+def test_a_realistic_run_trained_on_the_matcher_scale_is_not_resumed(tmp_path):
+    from pipeline.rl.train import ResumeMismatchError, TrainConfig, _resume_changes, run_settings
+
+    cfg = TrainConfig(variant="realistic", out=tmp_path)
+    assert run_settings(cfg)["scale_source"] == "goal_registration"
+    assert "scale_source" not in run_settings(TrainConfig())
+    old = {k: v for k, v in run_settings(cfg).items() if k != "scale_source"}  # a checkpoint from before
+    with pytest.raises(ResumeMismatchError, match="scale_source"):
+        _resume_changes(cfg, dict(settings=old))
+    assert _resume_changes(cfg, dict(settings=run_settings(cfg))) == {}

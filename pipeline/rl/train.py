@@ -44,6 +44,7 @@ from pipeline.rollout import Episode, Step, run_episodes
 from pipeline.servo_env import default_matcher, make_servo_env
 from pipeline.viz import save_training_plots
 from tasks import Variant
+from tasks.visual_servo import CONTROL_MODES
 
 CHECKPOINT = "checkpoint.pt"
 EPISODE_LOG = "train_episodes.csv"
@@ -147,9 +148,12 @@ class TrainConfig:
 
 def run_settings(cfg: TrainConfig) -> dict:
     """``cfg`` as a flat JSON-like dict (``sac.*`` and ``warmstart.*`` nested fields, paths absolute),
-    without ``out``."""
+    without ``out``; 3-axis variants add the state's ``scale_source``, so that a run trained on another
+    scale error is not resumed."""
     flat = json.loads(json.dumps(asdict(cfg), default=str))
     flat.pop("out")
+    if CONTROL_MODES[cfg.variant] == "pd_tool_vel_z":
+        flat["scale_source"] = DEFAULT_SCALE_SOURCE
     if cfg.demos is not None:
         flat["demos"] = str(Path(cfg.demos).resolve())
     nested = ("sac", "warmstart")
