@@ -18,8 +18,8 @@ import torch
 from pipeline.data.schema import environment_state_from_obs, wrist_image_from_obs
 from pipeline.expert import MinkExpert, inject_noise
 from pipeline.perception import MatcherName
-from pipeline.rollout import Episode, Step, run_episodes
 from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE
+from pipeline.rollout import Episode, Step, run_episodes
 from pipeline.servo_env import default_matcher, make_servo_env
 from tasks import Variant
 from tasks.visual_servo import CONTROL_MODES
