@@ -28,9 +28,9 @@ from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
 import tasks
 from pipeline.perception import DEFAULT_MATCHER, SCALE_MATCHER
-from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, ServoStateWrapper
+from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, ServoStateWrapper
 from pipeline.pixel_state import PixelStateWrapper
-from tasks.visual_servo import CONTROL_MODES
+from tasks.visual_servo import CONTROL_MODES, variant_action_dim
 
 SIM_BACKENDS = ("physx_cpu", "physx_cuda")
 OBSERVATIONS = ("matcher", "pixels")
@@ -39,7 +39,7 @@ OBSERVATIONS = ("matcher", "pixels")
 def default_matcher(variant: str = "default", control_mode: str | None = None) -> str:
     """``DEFAULT_MATCHER`` for 2-axis actions; ``SCALE_MATCHER`` for 3-axis ones, whose state holds
     the scale error."""
-    return SCALE_MATCHER if (control_mode or CONTROL_MODES[variant]) == "pd_tool_vel_z" else DEFAULT_MATCHER
+    return SCALE_MATCHER if variant_action_dim(variant, control_mode) == SCALE_ACTION_DIM else DEFAULT_MATCHER
 
 
 def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_envs: int = 1,

@@ -107,6 +107,11 @@ CONTROL_FREQ = 10
 CONTROL_MODES = {"default": "pd_tool_vel", "realistic": "pd_tool_vel_z", "uncalibrated": "pd_tool_vel",
                  "hard": "pd_tool_vel_z"}
 """The action space of each variant: (v_x, v_y), or (v_x, v_y, v_z) where the start height varies."""
+
+
+def variant_action_dim(variant: str, control_mode: str | None = None) -> int:
+    """Action size of ``variant`` under ``control_mode`` (None: the variant's own): 3 with v_z, else 2."""
+    return 3 if (control_mode or CONTROL_MODES[variant]) == "pd_tool_vel_z" else 2
 REALISTIC_SCENE_VARIANTS = ("realistic", "hard")
 """Variants on the textured scenes with a drawn start height."""
 UNCALIBRATED_VARIANTS = ("uncalibrated", "hard")

@@ -70,10 +70,10 @@ def test_realistic_scale_error_follows_the_camera_height():
         obs, _ = env.reset(seed=seed)
         goal = obs["extra"]["goal_image"]
         prepared = matcher.prepare(obs["extra"]["template"])
-        goal_centre = matcher.match_batch(goal, prepared)[:, :2]
+        goal_centre, goals = matcher.match_batch(goal, prepared)[:, :2], registration.prepare(goal)
         for h, view in zip(heights, task.views_above_goal(heights)):
             centre = matcher.match_batch(view, prepared)[:, :2]
-            log_sigma, _ = registration.log_scale(view, registration.prepare(goal), centre, goal_centre)
+            log_sigma, _ = registration.log_scale(view, goals, centre, goal_centre)
             errors.append((float(log_sigma[0]), float(np.log(HOME_CAMERA_HEIGHT / h))))
         after = task.get_obs()["sensor_data"]["wrist"]["rgb"]
         assert torch.equal(after, obs["sensor_data"]["wrist"]["rgb"])  # the scene and arm were put back

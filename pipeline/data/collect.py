@@ -18,11 +18,11 @@ import torch
 from pipeline.data.schema import environment_state_from_obs, wrist_image_from_obs
 from pipeline.expert import MinkExpert, inject_noise
 from pipeline.perception import MatcherName
-from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE
+from pipeline.perception.servo_state import scale_settings
 from pipeline.rollout import Episode, Step, run_episodes
 from pipeline.servo_env import default_matcher, make_servo_env
 from tasks import Variant
-from tasks.visual_servo import CONTROL_MODES
+from tasks.visual_servo import CONTROL_MODES, variant_action_dim
 
 
 @dataclass(frozen=True)
@@ -53,14 +53,14 @@ class CollectConfig:
     @property
     def num_axes(self) -> int:
         """Action size of the collected data (2 or 3)."""
-        return 3 if (self.control_mode or CONTROL_MODES[self.variant]) == "pd_tool_vel_z" else 2
+        return variant_action_dim(self.variant, self.control_mode)
 
     def data_settings(self) -> dict:
         """The settings that define what a recorded frame means (all of them): a resumed collection
         must use the dataset's (``DemoWriter(settings=...)``)."""
-        settings = asdict(self) | dict(matcher=self.matcher or default_matcher(self.variant, self.control_mode),
-                                       control_mode=self.control_mode or CONTROL_MODES[self.variant])
-        return settings | (dict(scale_source=DEFAULT_SCALE_SOURCE) if self.num_axes == 3 else {})
+        return asdict(self) | scale_settings(self.num_axes) | dict(
+            matcher=self.matcher or default_matcher(self.variant, self.control_mode),
+            control_mode=self.control_mode or CONTROL_MODES[self.variant])
 
 
 PROBE_ACTION = 1.0

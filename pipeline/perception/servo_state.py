@@ -53,6 +53,12 @@ SCALE_SOURCES = ("goal_registration", "matcher")
 DEFAULT_SCALE_SOURCE = "goal_registration"
 
 
+def scale_settings(action_dim: int) -> dict:
+    """What a recorded or trained state of an ``action_dim``-axis action depends on besides the
+    matcher: ``{"scale_source": DEFAULT_SCALE_SOURCE}`` for 3-axis states, ``{}`` for 2-axis ones (no e_s)."""
+    return {"scale_source": DEFAULT_SCALE_SOURCE} if action_dim == SCALE_ACTION_DIM else {}
+
+
 def state_layout(action_dim: int, history: int = 0) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """Where s(t) holds (the error to the goal: e_x, e_y[, e_s]; a(t-1)) for an ``action_dim``-axis
     action, for every one of the ``history`` + 1 stacked steps (oldest first; the error entries in

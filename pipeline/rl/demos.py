@@ -72,9 +72,10 @@ def check_demo_settings(root: str | Path, **expected) -> None:
     if wrong:
         raise ValueError(f"the demos at {root} were recorded with other settings than this agent's: "
                          + ", ".join(f"{k} {old!r} (demos) vs {new!r} (agent)" for k, (old, new) in wrong.items())
-                         + "; record demos with the same --variant and at least this --history (collect_demos.py; "
-                         "demos of a 3-axis variant recorded before the goal-image scale error must be recorded "
-                         "again), or train with theirs")
+                         + "; record demos with the same --variant and at least this --history (collect_demos.py"
+                         + ("; demos of a 3-axis variant recorded before the goal-image scale error must be "
+                            "recorded again" if "scale_source" in wrong else "")
+                         + "), or train with theirs")
 
 
 def demo_buffer(root: str | Path, repo_id: str | None = None, capacity: int | None = None,

@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from pipeline.evaluation import EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate
 from pipeline.perception import MatcherName
-from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, state_layout
+from pipeline.perception.servo_state import scale_settings, state_layout
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
 from pipeline.rl.drq import PixelConfig, PixelSACAgent
 from pipeline.rl.sac import SACAgent, SACConfig
@@ -44,7 +44,7 @@ from pipeline.rollout import Episode, Step, run_episodes
 from pipeline.servo_env import default_matcher, make_servo_env
 from pipeline.viz import save_training_plots
 from tasks import Variant
-from tasks.visual_servo import CONTROL_MODES
+from tasks.visual_servo import variant_action_dim
 
 CHECKPOINT = "checkpoint.pt"
 EPISODE_LOG = "train_episodes.csv"
@@ -152,8 +152,7 @@ def run_settings(cfg: TrainConfig) -> dict:
     scale error is not resumed."""
     flat = json.loads(json.dumps(asdict(cfg), default=str))
     flat.pop("out")
-    if CONTROL_MODES[cfg.variant] == "pd_tool_vel_z":
-        flat["scale_source"] = DEFAULT_SCALE_SOURCE
+    flat |= scale_settings(variant_action_dim(cfg.variant))
     if cfg.demos is not None:
         flat["demos"] = str(Path(cfg.demos).resolve())
     nested = ("sac", "warmstart")
@@ -248,8 +247,7 @@ def train(cfg: TrainConfig) -> dict:
     sampler = online
     if cfg.bc_warmstart:
         from pipeline.rl.demos import check_demo_settings, demo_buffer  # imports lerobot: only when needed
-        scale = dict(scale_source=DEFAULT_SCALE_SOURCE) if sac_cfg.action_dim == SCALE_ACTION_DIM else {}
-        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history, **scale)
+        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history, **scale_settings(sac_cfg.action_dim))
         # executed actions: consistent (s, a, s') for the critic; BC learns the clean expert labels
         demos = demo_buffer(cfg.demos, history=cfg.history)
         if not logs["warmstart"]:
