@@ -129,16 +129,20 @@ def test_cached_spectrum_ncc_equals_ncc_map():
     features = torch.randn(3, 6, 40, 52, generator=generator)
     templates = torch.randn(3, 6, 9, 7, generator=generator)
     maps = FeatureMapNCC(features)
-    torch.testing.assert_close(maps.scores(TemplateSpectra(templates)), ncc_map(features, templates), atol=1e-5, rtol=0)
-    one = maps.scores(TemplateSpectra(templates[:1]))  # one template against every map
+    torch.testing.assert_close(maps.scores(TemplateSpectra(templates))[0], ncc_map(features, templates), atol=1e-5, rtol=0)
+    one = maps.scores(TemplateSpectra(templates[:1]))[0]  # one template against every map
     torch.testing.assert_close(one[2], ncc_map(features[2:], templates[:1])[0], atol=1e-5, rtol=0)
+    larger = torch.randn(3, 6, 13, 11, generator=generator)  # two sizes in one stack
+    both = maps.scores(TemplateSpectra([templates, larger]))
+    for scores, kernels in zip(both, (templates, larger)):
+        torch.testing.assert_close(scores, ncc_map(features, kernels), atol=1e-5, rtol=0)
 
 
 def test_image_centred_ncc_is_the_cosine_after_removing_the_maps_channel_means():
     generator = torch.Generator().manual_seed(1)
     features = torch.rand(2, 5, 30, 34, generator=generator)
     template = torch.rand(1, 5, 6, 8, generator=generator)
-    scores = FeatureMapNCC(features, "image").scores(TemplateSpectra(template, "image"))
+    scores = FeatureMapNCC(features, "image").scores(TemplateSpectra(template, "image"))[0]
     for b in range(2):
         mean = features[b:b + 1].mean((2, 3), keepdim=True)
         window, kernel = features[b:b + 1] - mean, template - mean

@@ -107,8 +107,8 @@ class FeatureExtractor(nn.Module):
         """pixel_mean, pixel_std: per-channel input normalisation in [0, 1] units (torchvision's)."""
         super().__init__()
         self.body, self.stride, self.name = body.eval(), stride, name
-        self.context_cells = math.ceil((receptive_field // 2) / stride)
-        self.context_px = self.context_cells * stride
+        self.context_px = context_px(receptive_field, stride)
+        self.context_cells = self.context_px // stride
         self.register_buffer("pixel_mean", torch.as_tensor(pixel_mean, dtype=torch.float32).view(1, 3, 1, 1) * 255)
         self.register_buffer("pixel_std", torch.as_tensor(pixel_std, dtype=torch.float32).view(1, 3, 1, 1) * 255)
 
@@ -131,16 +131,24 @@ class FeatureExtractor(nn.Module):
         return cls(features[:layer.depth], layer.stride, layer.receptive_field, transform.mean, transform.std,
                    name=f"{backbone}[:{layer.depth}]")
 
-    def padded_input(self, images: torch.Tensor) -> torch.Tensor:
-        """uint8 (B, H, W, 3) -> normalised float (B, 3, H + 2 context_px, W + 2 context_px), border replicated."""
+    def padded_input(self, images: torch.Tensor, context: int | None = None) -> torch.Tensor:
+        """uint8 (B, H, W, 3) -> normalised float (B, 3, H + 2 c, W + 2 c), border replicated by
+        c = ``context`` px (default ``context_px``)."""
+        context = self.context_px if context is None else context
         pixels = (images.permute(0, 3, 1, 2).float() - self.pixel_mean) / self.pixel_std
-        if self.context_px:
-            pixels = F.pad(pixels, [self.context_px] * 4, mode="replicate")
+        if context:
+            pixels = F.pad(pixels, [context] * 4, mode="replicate")
         return pixels.contiguous(memory_format=torch.channels_last)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         features = self.body(self.padded_input(images))
         return _crop_cells(features, self.context_cells)
+
+
+def context_px(receptive_field: int, stride: int) -> int:
+    """Border context (px) for a map of that receptive field and stride (px): half the field,
+    rounded up to whole cells, so cropping it again drops whole cells."""
+    return math.ceil((receptive_field // 2) / stride) * stride
 
 
 def _crop_cells(features: torch.Tensor, cells: int) -> torch.Tensor:
@@ -217,9 +225,16 @@ class MultiTapExtractor(FeatureExtractor):
         transform = weights.transforms()
         return cls(features, taps, transform.mean, transform.std, name=f"{backbone}{{{','.join(taps)}}}")
 
-    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+    def forward(self, images: torch.Tensor, taps: tuple[int, ...] | None = None) -> list[torch.Tensor]:
+        """The maps of ``taps`` (indices into ``self.taps``, default all), in that order. The pass
+        stops after the block of the deepest one, and the border context is the one they need: the
+        maps are those of the full pass (a cell never sees past its context), at less cost."""
+        taps = tuple(range(len(self.taps))) if taps is None else taps
+        wanted = [self.taps[k] for k in taps]
+        context = context_px(max(t.receptive_field for t in wanted), max(t.stride for t in wanted))
+        last_block = max(int(t.module.split(".")[0]) for t in wanted)
         self._outputs.clear()
-        self.body(self.padded_input(images))
-        features = [_crop_cells(self._outputs[tap.module], self.context_px // tap.stride) for tap in self.taps]
+        self.body[:last_block + 1](self.padded_input(images, context))
+        features = [_crop_cells(self._outputs[tap.module], context // tap.stride) for tap in wanted]
         self._outputs.clear()
         return features

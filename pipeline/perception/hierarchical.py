@@ -3,13 +3,14 @@
 In the spirit of Deep-DIM (Gao and Spratling 2021, whose best VGG features fuse a first-block layer
 with fourth-block layers): NCC (Eq. 1) is computed on several depths of one backbone and fused.
 
-- **Taps.** One forward pass of the image through the backbone gives a feature map per tap
-  (``backbones.MultiTapExtractor``); each map's FFT and summed-area tables are computed once per
-  image (``ncc.FeatureMapNCC``) and shared by every template scale.
+- **Taps.** One forward pass of the image through the backbone gives a feature map per tap used
+  (``backbones.MultiTapExtractor``, which stops after the deepest one); each map's FFT and
+  summed-area tables are computed once per image (``ncc.FeatureMapNCC``) and shared by every
+  template scale.
 - **Scales.** At ``prepare`` (once per episode) the template is resized by each factor sigma of
   ``scales`` (bilinear, antialiased) and passed through the same taps; its spectra are kept per map
-  size (``ncc.TemplateSpectra``), so a step costs one image forward pass plus, per tap and scale,
-  one channel-summed spectrum product and one inverse FFT.
+  size, stacked over the scales (``ncc.TemplateSpectra``), so a step costs one image forward pass
+  plus, per tap, one channel-summed product of spectra and one batched inverse FFT for all scales.
 - **Centring.** The shallow tap uses Eq. 1 (each window's channel means removed); deeper taps
   remove the image's channel means instead (``ncc.CENTRINGS``), which keeps how strongly each
   feature is present in a window - for deep features that is most of what they say.
@@ -80,13 +81,14 @@ class PreparedTemplates:
     """Templates prepared once per episode.
 
     enlarge: factor applied to templates and images (1: none); taps: indices of the taps used;
-    sizes: per scale, the scaled template's (h, w) in enlarged pixels; spectra[scale][tap]."""
+    sizes: per scale, the scaled template's (h, w) in enlarged pixels; spectra: per used tap, the
+    features of the templates at every scale."""
     count: int
     template_hw: tuple[int, int]
     enlarge: float
     taps: tuple[int, ...]
     sizes: list[tuple[int, int]]
-    spectra: list[list[TemplateSpectra]] = field(repr=False)
+    spectra: list[TemplateSpectra] = field(repr=False)
 
 
 class HierarchicalNCCMatcher(TemplateMatcher):
@@ -135,10 +137,11 @@ class HierarchicalNCCMatcher(TemplateMatcher):
                      if weight > 0 and smallest / tap.stride >= MIN_TEMPLATE_CELLS)
         if not taps:
             taps = (min(range(len(self.extractor.taps)), key=lambda k: self.extractor.taps[k].stride),)
-        spectra = []
+        per_tap = [[] for _ in taps]
         for size in sizes:
-            features = self.extractor(resize_images(templates, size))
-            spectra.append([TemplateSpectra(features[k], self.centrings[k]) for k in taps])
+            for templates_at_tap, features in zip(per_tap, self.extractor(resize_images(templates, size), taps)):
+                templates_at_tap.append(features)
+        spectra = [TemplateSpectra(features, self.centrings[k]) for k, features in zip(taps, per_tap)]
         return PreparedTemplates(len(templates), (h, w), enlarge, taps, sizes, spectra)
 
     def template_shape(self, prepared: PreparedTemplates) -> tuple[int, int, int]:
@@ -150,18 +153,19 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         images = images.to(self.device)
         if prepared.enlarge > 1:
             images = resize_images(images, tuple(round(n * prepared.enlarge) for n in images.shape[1:3]))
-        features = self.extractor(images)
-        maps = {k: FeatureMapNCC(features[k], self.centrings[k]) for k in prepared.taps}
+        features = self.extractor(images, prepared.taps)
+        maps = {k: FeatureMapNCC(f, self.centrings[k]) for k, f in zip(prepared.taps, features)}
         strides = [self.extractor.taps[k].stride for k in prepared.taps]
         fine = min(strides)
         weights = torch.tensor([self.weights[k] for k in prepared.taps])
         weights = (weights / weights.sum()).tolist()
+        scores = [maps[k].scores(spectra) for k, spectra in zip(prepared.taps, prepared.spectra)]  # [tap][scale]
+        finest = strides.index(fine)
         fused = []
-        for spectra in prepared.spectra:
-            scores = [maps[k].scores(spectrum) for k, spectrum in zip(prepared.taps, spectra)]
-            size = next(s.shape[-2:] for s, stride in zip(scores, strides) if stride == fine)
-            fused.append(sum(weight * _on_fine_grid(s, stride // fine, size)
-                             for weight, s, stride in zip(weights, scores, strides)))
+        for scale in range(len(prepared.sizes)):
+            size = scores[finest][scale].shape[-2:]
+            fused.append(sum(weight * _on_fine_grid(tap_scores[scale], stride // fine, size)
+                             for weight, tap_scores, stride in zip(weights, scores, strides)))
         return fused, fine
 
     @torch.inference_mode()
