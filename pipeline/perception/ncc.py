@@ -134,10 +134,9 @@ class FeatureMapNCC:
     With ``"window"`` centring the same quantity as ``ncc_map`` (Eq. 1), organised so that the map's
     FFT and its summed-area tables are computed once per image and shared by every template size:
     the numerators of all sizes are one channel-summed product of spectra and one batched inverse
-    FFT, the window sums and energies are four look-ups per size in the summed-area tables. The
-    energy table is float64 (flat windows must not cancel into noise); the per-channel tables of
-    Eq. 1's window means are float32, 2x cheaper to read (on the 500 realistic benchmark frames the
-    scores moved by at most 2e-7 and no match by more than 2e-5 px against float64).
+    FFT, the window sums and energies are four look-ups per size in the summed-area tables (float64:
+    in float32 a 640x360 map's corner sums lose the window sums of small templates, and flat
+    windows cancel into noise).
     ``"image"`` centring (see ``CENTRINGS``) needs only single-channel tables: with the map centred
     by its channel means mu, sum (x - mu)(t - mu) = x~ * t - sum_c mu_c (window sum of x~_c)."""
 
@@ -151,7 +150,7 @@ class FeatureMapNCC:
         self.spectrum = torch.fft.rfft2(features)
         self.energy_integral = integral_image(features.square().sum(1))  # (B, H+1, W+1)
         if centring == "window":
-            self.channel_integral = integral_image(features, torch.float32)  # (B, C, H+1, W+1)
+            self.channel_integral = integral_image(features)  # (B, C, H+1, W+1)
         else:
             self.mean_weighted_integral = integral_image((features * self.mean).sum(1))  # (B, H+1, W+1)
 
@@ -167,7 +166,7 @@ class FeatureMapNCC:
             window_energy = window_sum(self.energy_integral, h, w)
             if self.centring == "window":
                 channel_sums = window_sum(self.channel_integral, h, w)
-                window_energy = window_energy - channel_sums.square().sum(1).double() / (h * w)
+                window_energy = window_energy - channel_sums.square().sum(1) / (h * w)
                 template_energy = templates.square_sums[k]
             else:
                 numerator = numerator - window_sum(self.mean_weighted_integral, h, w)
