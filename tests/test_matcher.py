@@ -138,6 +138,22 @@ def test_cached_spectrum_ncc_equals_ncc_map():
         torch.testing.assert_close(scores, ncc_map(features, kernels), atol=1e-5, rtol=0)
 
 
+def test_window_ncc_keeps_small_windows_exact_on_a_large_map():
+    """A KTM-sized map (stem grid of a 1280x720 photo) with a bright half: the summed-area tables
+    must keep a 5x5 window's sums (float32 tables moved a KTM match by 197 px)."""
+    generator = torch.Generator().manual_seed(2)
+    features = torch.rand(1, 4, 360, 640, generator=generator) + 30.0 * (torch.arange(640) >= 320)
+    template = features[:, :, 300:305, 600:605].clone()
+    scores = FeatureMapNCC(features).scores(TemplateSpectra(template))[0][0]
+    x, kernel = features.double(), (template - template.mean((2, 3), keepdim=True)).double()
+    ones = torch.ones(1, 4, 5, 5, dtype=torch.float64)
+    energy = torch.nn.functional.conv2d(x.square(), ones)[0, 0] - torch.nn.functional.conv2d(
+        x, torch.ones(4, 1, 5, 5, dtype=torch.float64), groups=4)[0].square().sum(0) / 25
+    expected = torch.nn.functional.conv2d(x, kernel)[0, 0] / torch.sqrt(energy * kernel.square().sum())
+    torch.testing.assert_close(scores.double(), expected, atol=1e-3, rtol=0)
+    assert scores.flatten().argmax() == 300 * scores.shape[1] + 600
+
+
 def test_image_centred_ncc_is_the_cosine_after_removing_the_maps_channel_means():
     generator = torch.Generator().manual_seed(1)
     features = torch.rand(2, 5, 30, 34, generator=generator)

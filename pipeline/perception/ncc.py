@@ -14,11 +14,11 @@ FLAT_WINDOW_EPS = 1e-6
 """A window whose centred energy is below this fraction of the template's gets a score near 0."""
 
 
-def integral_image(x: torch.Tensor, dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """Summed-area table of x (..., H, W) -> (..., H+1, W+1) in ``dtype``, zero first row and column.
+def integral_image(x: torch.Tensor) -> torch.Tensor:
+    """float64 summed-area table of x (..., H, W) -> (..., H+1, W+1), zero first row and column.
 
     Padded first and summed in place: 2.5x faster on CPU than padding the cumulative sums."""
-    return F.pad(x, (1, 0, 1, 0)).to(dtype).cumsum_(-1).cumsum_(-2)
+    return F.pad(x, (1, 0, 1, 0)).double().cumsum_(-1).cumsum_(-2)
 
 
 def window_sum(integral: torch.Tensor, h: int, w: int) -> torch.Tensor:
