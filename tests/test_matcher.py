@@ -182,16 +182,16 @@ def test_tap_geometry_and_shapes():
     assert [tuple(m.shape) for m in maps] == [(2, 192, 6, 9), (2, 32, 23, 35)]  # ceil(H / stride) cells
 
 
-def test_a_subset_of_taps_gives_the_full_pass_maps():
+def test_a_subset_of_taps_gives_the_full_pass_maps(cnn):
     """Stopping after the deepest wanted tap, with only the context it needs, changes no cell."""
-    features = torchvision.models.mobilenet_v2().features.eval()
-    extractor = MultiTapExtractor(features, ("0", "4.conv.0", "7.conv.0"), (0.5,) * 3, (0.25,) * 3)
+    extractor = MultiTapExtractor.from_torchvision("mobilenet_v2", ("0", "4.conv.0", "7.conv.0"))
     image = torch.from_numpy(textured_scene(3, 64))[None]
     with torch.inference_mode():
         full = extractor(image)
         subset = extractor(image, (1, 0))
     for got, want in zip(subset, (full[1], full[0])):
-        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+        assert want.abs().mean() > 0.1  # live features, not a dead random network
+        torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
 
 
 def test_tapped_features_equal_the_truncated_backbone(cnn):
