@@ -117,3 +117,24 @@ def test_a_realistic_run_trained_on_the_matcher_scale_is_not_resumed(tmp_path):
     with pytest.raises(ResumeMismatchError, match="scale_source"):
         _resume_changes(cfg, dict(settings=old))
     assert _resume_changes(cfg, dict(settings=run_settings(cfg))) == {}
+
+
+def test_demos_and_runs_record_the_hncc_taps_and_demos_from_the_stem_taps_are_refused(tmp_path):
+    import json
+
+    from pipeline.data.collect import CollectConfig
+    from pipeline.perception import matcher_settings
+    from pipeline.rl.demos import check_demo_settings
+    from pipeline.rl.train import TrainConfig, run_settings
+
+    taps = matcher_settings("hncc_mobilenet_v2")["hncc_taps"]
+    assert taps == "1,4.conv.0,7.conv.0" and matcher_settings("cnn_mobilenet_v2") == {}
+    assert CollectConfig(variant="realistic").data_settings()["hncc_taps"] == taps
+    assert "hncc_taps" not in CollectConfig().data_settings()  # the default task's matcher is not hncc
+    assert run_settings(TrainConfig(variant="realistic", out=tmp_path))["hncc_taps"] == taps
+    old = dict(variant="realistic", history=0, scale_source="goal_registration", matcher="hncc_mobilenet_v2")
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old)]))
+    with pytest.raises(ValueError, match="hncc_taps '0,4.conv.0,7.conv.0' .demos. vs '1,4.conv.0,7.conv.0'.*recorded again"):
+        check_demo_settings(tmp_path, variant="realistic", history=0, scale_source="goal_registration", hncc_taps=taps)
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old | dict(hncc_taps=taps))]))
+    check_demo_settings(tmp_path, variant="realistic", history=0, scale_source="goal_registration", hncc_taps=taps)

@@ -17,7 +17,7 @@ import torch
 
 from pipeline.data.schema import environment_state_from_obs, wrist_image_from_obs
 from pipeline.expert import MinkExpert, inject_noise
-from pipeline.perception import MatcherName
+from pipeline.perception import MatcherName, matcher_settings
 from pipeline.perception.servo_state import scale_settings
 from pipeline.rollout import Episode, Step, run_episodes
 from pipeline.servo_env import default_matcher, make_servo_env
@@ -58,9 +58,9 @@ class CollectConfig:
     def data_settings(self) -> dict:
         """The settings that define what a recorded frame means (all of them): a resumed collection
         must use the dataset's (``DemoWriter(settings=...)``)."""
-        return asdict(self) | scale_settings(self.num_axes) | dict(
-            matcher=self.matcher or default_matcher(self.variant, self.control_mode),
-            control_mode=self.control_mode or CONTROL_MODES[self.variant])
+        matcher = self.matcher or default_matcher(self.variant, self.control_mode)
+        return asdict(self) | scale_settings(self.num_axes) | matcher_settings(matcher) | dict(
+            matcher=matcher, control_mode=self.control_mode or CONTROL_MODES[self.variant])
 
 
 PROBE_ACTION = 1.0

@@ -23,6 +23,15 @@ MatcherName = Literal[MATCHER_NAMES]
 """A matcher name, as a type (command lines list the choices)."""
 
 
+def matcher_settings(name: str) -> dict:
+    """What the output of matcher ``name`` depends on besides its name, for datasets and runs to
+    record: an ``hncc_*`` matcher's taps (``{"hncc_taps": "1,4.conv.0,7.conv.0"}``), which changed
+    under the same name; ``{}`` for the other matchers."""
+    if name.startswith("hncc_") and name[5:] in HIERARCHIES:
+        return {"hncc_taps": ",".join(HIERARCHIES[name[5:]].taps)}
+    return {}
+
+
 def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
     """A matcher by name (one of MATCHER_NAMES); ``deep_kwargs`` go to ``DeepNCCMatcher`` or
     ``HierarchicalNCCMatcher`` (device, scales, ...)."""
@@ -38,4 +47,4 @@ def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
 
 
 __all__ = ["DEFAULT_MATCHER", "MATCHER_NAMES", "SCALE_MATCHER", "MatcherName", "DeepNCCMatcher", "HierarchicalNCCMatcher",
-           "KeypointMatcher", "PixelNCCMatcher", "TemplateMatcher", "make_matcher"]
+           "KeypointMatcher", "PixelNCCMatcher", "TemplateMatcher", "make_matcher", "matcher_settings"]

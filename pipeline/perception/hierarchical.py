@@ -53,10 +53,12 @@ class Hierarchy:
 
 
 HIERARCHIES = {
-    # stem (RF 3 px, stride 2) with Eq. 1's window means; block 4's and block 7's ReLU6 expansions
-    # (RF 19 / 59 px, stride 4 / 8) centred by the image's channel means, weighted 2: measured on
-    # the KTM real pairs (docs/design.md, Matcher).
-    "mobilenet_v2": Hierarchy(taps=("0", "4.conv.0", "7.conv.0"), weights=(1.0, 2.0, 2.0),
+    # block 1's output (16 channels, RF 7 px, stride 2) with Eq. 1's window means; block 4's and
+    # block 7's ReLU6 expansions (RF 19 / 59 px, stride 4 / 8) centred by the image's channel means,
+    # weighted 2. The deep taps and weights were measured on the KTM real pairs; block 1 replaced
+    # the stem (RF 3, 32 channels) on the realistic scenes: 88.4 against 86.8 % of 500 frames,
+    # smallest targets 85.6 against 77.6 %, KTM AUC unchanged (docs/design.md, Matcher).
+    "mobilenet_v2": Hierarchy(taps=("1", "4.conv.0", "7.conv.0"), weights=(1.0, 2.0, 2.0),
                               centrings=("window", "image", "image")),
     # Deep-DIM's choice translated to VGG-16: conv1_2, conv4_1 and conv4_2 (after their ReLUs). Untested
     # here: its weights cannot be had on this machine.

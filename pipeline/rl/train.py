@@ -35,7 +35,7 @@ import torch
 from tqdm import tqdm
 
 from pipeline.evaluation import EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate
-from pipeline.perception import MatcherName
+from pipeline.perception import MatcherName, matcher_settings
 from pipeline.perception.servo_state import scale_settings, state_layout
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
 from pipeline.rl.drq import PixelConfig, PixelSACAgent
@@ -148,11 +148,11 @@ class TrainConfig:
 
 def run_settings(cfg: TrainConfig) -> dict:
     """``cfg`` as a flat JSON-like dict (``sac.*`` and ``warmstart.*`` nested fields, paths absolute),
-    without ``out``; 3-axis variants add the state's ``scale_source``, so that a run trained on another
-    scale error is not resumed."""
+    without ``out``; 3-axis variants add the state's ``scale_source`` and hncc matchers their taps
+    (``matcher_settings``), so that a run trained on another state is not resumed."""
     flat = json.loads(json.dumps(asdict(cfg), default=str))
     flat.pop("out")
-    flat |= scale_settings(variant_action_dim(cfg.variant))
+    flat |= scale_settings(variant_action_dim(cfg.variant)) | matcher_settings(cfg.matcher)
     if cfg.demos is not None:
         flat["demos"] = str(Path(cfg.demos).resolve())
     nested = ("sac", "warmstart")
@@ -247,7 +247,8 @@ def train(cfg: TrainConfig) -> dict:
     sampler = online
     if cfg.bc_warmstart:
         from pipeline.rl.demos import check_demo_settings, demo_buffer  # imports lerobot: only when needed
-        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history, **scale_settings(sac_cfg.action_dim))
+        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history, **scale_settings(sac_cfg.action_dim),
+                            **matcher_settings(cfg.matcher))
         # executed actions: consistent (s, a, s') for the critic; BC learns the clean expert labels
         demos = demo_buffer(cfg.demos, history=cfg.history)
         if not logs["warmstart"]:
