@@ -139,10 +139,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
                      if weight > 0 and smallest / tap.stride >= MIN_TEMPLATE_CELLS)
         if not taps:
             taps = (min(range(len(self.extractor.taps)), key=lambda k: self.extractor.taps[k].stride),)
-        per_tap = [[] for _ in taps]
-        for size in sizes:
-            for templates_at_tap, features in zip(per_tap, self.extractor(resize_images(templates, size), taps)):
-                templates_at_tap.append(features)
+        per_tap = zip(*(self.extractor(resize_images(templates, size), taps) for size in sizes))  # [tap][scale]
         spectra = [TemplateSpectra(features, self.centrings[k]) for k, features in zip(taps, per_tap)]
         return PreparedTemplates(len(templates), (h, w), enlarge, taps, sizes, spectra)
 

@@ -160,6 +160,7 @@ class FeatureMapNCC:
             raise ValueError(f"templates prepared for {templates.centring!r} centring, map for {self.centring!r}")
         height, width = self.size
         correlations = torch.fft.irfft2((self.spectrum * templates.conjugate_spectra(self.size)).sum(2), s=self.size)
+        mean = self.mean.double()[:, :, 0, 0]  # (B, C)
         scores = []
         for k, (h, w) in enumerate(templates.shapes):
             numerator = correlations[k, :, :height - h + 1, :width - w + 1]
@@ -170,7 +171,6 @@ class FeatureMapNCC:
                 template_energy = templates.square_sums[k]
             else:
                 numerator = numerator - window_sum(self.mean_weighted_integral, h, w)
-                mean = self.mean.double()[:, :, 0, 0]  # (B, C)
                 template_energy = (templates.square_sums[k] - 2 * (mean * templates.channel_sums[k]).sum(1)
                                    + h * w * mean.square().sum(1))
             template_energy = template_energy[:, None, None]
