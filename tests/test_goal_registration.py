@@ -119,7 +119,7 @@ def test_a_realistic_run_trained_on_the_matcher_scale_is_not_resumed(tmp_path):
     assert _resume_changes(cfg, dict(settings=run_settings(cfg))) == {}
 
 
-def test_demos_and_runs_record_the_hncc_taps_and_demos_from_the_stem_taps_are_refused(tmp_path):
+def test_demos_and_runs_record_the_hncc_settings_and_demos_from_an_older_hncc_are_refused(tmp_path):
     import json
 
     from pipeline.data.collect import CollectConfig
@@ -127,14 +127,19 @@ def test_demos_and_runs_record_the_hncc_taps_and_demos_from_the_stem_taps_are_re
     from pipeline.rl.demos import check_demo_settings
     from pipeline.rl.train import TrainConfig, run_settings
 
-    taps = matcher_settings("hncc_mobilenet_v2")["hncc_taps"]
-    assert taps == "1,4.conv.0,7.conv.0" and matcher_settings("cnn_mobilenet_v2") == {}
-    assert CollectConfig(variant="realistic").data_settings()["hncc_taps"] == taps
+    hncc = matcher_settings("hncc_mobilenet_v2")
+    assert hncc["hncc_taps"] == "1,4.conv.0,7.conv.0" and hncc["hncc_verification"] == "3,0.8,2.0,8,16,10.0,image"
+    assert matcher_settings("cnn_mobilenet_v2") == {}
+    assert CollectConfig(variant="realistic").data_settings().items() >= hncc.items()
     assert "hncc_taps" not in CollectConfig().data_settings()  # the default task's matcher is not hncc
-    assert run_settings(TrainConfig(variant="realistic", out=tmp_path))["hncc_taps"] == taps
+    assert run_settings(TrainConfig(variant="realistic", out=tmp_path)).items() >= hncc.items()
+    agent = dict(variant="realistic", history=0, scale_source="goal_registration", **hncc)
     old = dict(variant="realistic", history=0, scale_source="goal_registration", matcher="hncc_mobilenet_v2")
-    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old)]))
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old)]))  # stem taps, no verification
     with pytest.raises(ValueError, match="hncc_taps '0,4.conv.0,7.conv.0' .demos. vs '1,4.conv.0,7.conv.0'.*recorded again"):
-        check_demo_settings(tmp_path, variant="realistic", history=0, scale_source="goal_registration", hncc_taps=taps)
-    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old | dict(hncc_taps=taps))]))
-    check_demo_settings(tmp_path, variant="realistic", history=0, scale_source="goal_registration", hncc_taps=taps)
+        check_demo_settings(tmp_path, **agent)
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old | dict(hncc_taps=hncc["hncc_taps"]))]))
+    with pytest.raises(ValueError, match="hncc_verification 'none' .demos. vs '3,0.8.*recorded again"):
+        check_demo_settings(tmp_path, **agent)
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old | hncc)]))
+    check_demo_settings(tmp_path, **agent)

@@ -13,7 +13,7 @@ from pipeline.perception.backbones import BACKBONES
 from pipeline.perception.base import TemplateMatcher
 from pipeline.perception.classical import KeypointMatcher, PixelNCCMatcher
 from pipeline.perception.deep_ncc import DeepNCCMatcher
-from pipeline.perception.hierarchical import HIERARCHIES, HierarchicalNCCMatcher
+from pipeline.perception.hierarchical import HIERARCHIES, HierarchicalNCCMatcher, Verification
 
 DEFAULT_MATCHER = "cnn_mobilenet_v2"
 SCALE_MATCHER = "hncc_mobilenet_v2"
@@ -25,10 +25,11 @@ MatcherName = Literal[MATCHER_NAMES]
 
 def matcher_settings(name: str) -> dict:
     """What the output of matcher ``name`` depends on besides its name, for datasets and runs to
-    record: an ``hncc_*`` matcher's taps (``{"hncc_taps": "1,4.conv.0,7.conv.0"}``), which changed
+    record: an ``hncc_*`` matcher's taps (``"hncc_taps": "1,4.conv.0,7.conv.0"``) and its default
+    verification of ambiguous peaks (``"hncc_verification"``, ``Verification.setting``), which changed
     under the same name; ``{}`` for the other matchers."""
     if name.startswith("hncc_") and name[5:] in HIERARCHIES:
-        return {"hncc_taps": ",".join(HIERARCHIES[name[5:]].taps)}
+        return {"hncc_taps": ",".join(HIERARCHIES[name[5:]].taps), "hncc_verification": Verification().setting()}
     return {}
 
 

@@ -20,6 +20,13 @@ with fourth-block layers): NCC (Eq. 1) is computed on several depths of one back
   scale; the best-scoring scale wins. Its sigma, refined by a parabola through the peak scores of
   that scale and its neighbours in log sigma, is the scale estimate: the target's size in the
   image divided by its size in the template (> 1: it looks larger than in the template).
+- **Verification of ambiguous peaks.** Where the runner-up peak (another place at least
+  ``Verification.separation_px`` away, any scale) scores above ``Verification.ambiguity`` times the
+  best, the best ``Verification.candidates`` places are matched again on image crops around them at
+  ``Verification.enlarge`` times the resolution (the template prepared at that resolution too), the
+  peak kept within ``margin_px`` of each place; the best verified peak is the match. A finer grid
+  separates look-alikes that the first grid blurs together, and only the ambiguous frames pay for it
+  (docs/design.md, "Verification").
 - **Small templates.** A tap is used only if the smallest scaled template spans at least
   ``MIN_TEMPLATE_CELLS`` of its cells on its shorter side (otherwise its NCC compares a cell or
   two); if no tap qualifies the finest one is used. A template whose shorter side is below
@@ -65,6 +72,31 @@ HIERARCHIES = {
     "vgg16": Hierarchy(taps=("3", "18", "20"), weights=(1.0, 2.0, 2.0), centrings=("window", "image", "image")),
 }
 
+@dataclass(frozen=True)
+class Verification:
+    """When and how ambiguous peaks are matched again at a finer resolution (module docstring).
+
+    candidates: places verified; ambiguity: verify when runner-up / best peak score exceeds this;
+    enlarge: resolution factor over the first match's; margin_px: how far (caller's px) the
+    verified peak may move from its place; context_px: image kept around each crop beyond the
+    template and margin, so the deep taps see real surroundings; separation_px: distinct places
+    are at least this far apart; centring: of every tap on the crops (``ncc.CENTRINGS``; ``"image"``
+    centres by each crop's channel means: as accurate as ``"window"`` on 300 held-out frames and 3x
+    cheaper, which computes a float64 summed-area table per channel of every tap)."""
+    candidates: int = 3
+    ambiguity: float = 0.8
+    enlarge: float = 2.0
+    margin_px: int = 8
+    context_px: int = 16
+    separation_px: float = 10.0
+    centring: str = "image"
+
+    def setting(self) -> str:
+        """A short record of these settings (datasets and runs store it)."""
+        return (f"{self.candidates},{self.ambiguity},{self.enlarge},{self.margin_px},{self.context_px},"
+                f"{self.separation_px},{self.centring}")
+
+
 DEFAULT_SCALES = tuple(round(2 ** (k / 4), 4) for k in range(-2, 3))
 """0.71, 0.84, 1, 1.19, 1.41: the realistic scenes' 0.7-1.4x in steps of 2^(1/4)."""
 
@@ -91,6 +123,8 @@ class PreparedTemplates:
     taps: tuple[int, ...]
     sizes: list[tuple[int, int]]
     spectra: list[TemplateSpectra] = field(repr=False)
+    verifiers: list["PreparedTemplates"] = field(default_factory=list, repr=False)
+    """Per template, itself prepared at the verification's resolution (empty: no verification)."""
 
 
 class HierarchicalNCCMatcher(TemplateMatcher):
@@ -100,11 +134,13 @@ class HierarchicalNCCMatcher(TemplateMatcher):
 
     def __init__(self, backbone: str | MultiTapExtractor = "mobilenet_v2", weights: tuple[float, ...] | None = None,
                  centrings: tuple[str, ...] | None = None, scales: tuple[float, ...] = DEFAULT_SCALES,
-                 min_template_side: int = 32, device: str | torch.device = "cpu", download: bool = False):
+                 min_template_side: int = 32, verification: Verification | None = Verification(),
+                 device: str | torch.device = "cpu", download: bool = False):
         """backbone: a key of HIERARCHIES (its taps, weights, centrings) or a ready MultiTapExtractor;
         weights: fusion weight per tap (default: the hierarchy's, or equal); centrings: per tap,
         ``"window"`` (Eq. 1) or ``"image"`` (default: the hierarchy's, or all ``"window"``); scales:
-        template resize factors; min_template_side: px below which templates and images are enlarged."""
+        template resize factors; min_template_side: px below which templates and images are enlarged;
+        verification: how ambiguous peaks are verified (None: never)."""
         if isinstance(backbone, str):
             if backbone not in HIERARCHIES:
                 raise ValueError(f"no tap hierarchy for {backbone!r}; choose from {sorted(HIERARCHIES)}")
@@ -125,14 +161,27 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         self.weights = weights
         self.scales = tuple(sorted(scales))
         self.min_template_side = min_template_side
+        if verification is not None and (verification.candidates < 2 or verification.enlarge <= 1):
+            raise ValueError(f"verification needs >= 2 candidates and enlarge > 1, got {verification}")
+        self.verification = verification
         self.name = f"hncc_{backbone.name.split('{')[0]}"
 
     @torch.inference_mode()
     def prepare(self, templates: torch.Tensor) -> PreparedTemplates:
         """(B, h, w, 3) uint8 templates -> per scale and tap, the features' spectra (kept per map size)."""
         templates = templates.to(self.device)
+        enlarge = max(1.0, self.min_template_side / min(templates.shape[1:3]))
+        prepared = self._prepared_at(templates, enlarge, self.centrings)
+        if self.verification is not None:
+            centrings = (self.verification.centring,) * len(self.centrings)
+            prepared.verifiers = [self._prepared_at(template[None], enlarge * self.verification.enlarge, centrings)
+                                  for template in templates]
+        return prepared
+
+    def _prepared_at(self, templates: torch.Tensor, enlarge: float, centrings: tuple[str, ...]) -> PreparedTemplates:
+        """``prepare`` with templates and images enlarged by ``enlarge`` and the taps' ``centrings``,
+        without verifiers."""
         h, w = templates.shape[1:3]
-        enlarge = max(1.0, self.min_template_side / min(h, w))
         sizes = [(max(1, round(h * enlarge * s)), max(1, round(w * enlarge * s))) for s in self.scales]
         smallest = min(min(size) for size in sizes)
         taps = tuple(k for k, (tap, weight) in enumerate(zip(self.extractor.taps, self.weights))
@@ -140,7 +189,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         if not taps:
             taps = (min(range(len(self.extractor.taps)), key=lambda k: self.extractor.taps[k].stride),)
         per_tap = zip(*(self.extractor(resize_images(templates, size), taps) for size in sizes))  # [tap][scale]
-        spectra = [TemplateSpectra(features, self.centrings[k]) for k, features in zip(taps, per_tap)]
+        spectra = [TemplateSpectra(features, centrings[k]) for k, features in zip(taps, per_tap)]
         return PreparedTemplates(len(templates), (h, w), enlarge, taps, sizes, spectra)
 
     def template_shape(self, prepared: PreparedTemplates) -> tuple[int, int, int]:
@@ -153,7 +202,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         if prepared.enlarge > 1:
             images = resize_images(images, tuple(round(n * prepared.enlarge) for n in images.shape[1:3]))
         features = self.extractor(images, prepared.taps)
-        maps = {k: FeatureMapNCC(f, self.centrings[k]) for k, f in zip(prepared.taps, features)}
+        maps = {k: FeatureMapNCC(f, spectra.centring) for k, f, spectra in zip(prepared.taps, features, prepared.spectra)}
         strides = [self.extractor.taps[k].stride for k in prepared.taps]
         fine = min(strides)
         weights = torch.tensor([self.weights[k] for k in prepared.taps])
@@ -172,17 +221,95 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         """Like ``match_batch``, plus the scale estimate: (B, 4) float32 (x, y, score, sigma), x, y in px."""
         images, prepared = self.checked_inputs(images, templates)
         fused, stride = self.fused_maps(images, prepared)
-        candidates = []
+        matches = self._best_of_scales(self._peaks(fused, stride, prepared))
+        if self.verification is not None:
+            for b, places in enumerate(self._ambiguous_places(fused, stride, prepared)):
+                if places is not None:
+                    matches[b] = self._verified(images[b], places, prepared.verifiers[b])
+        return matches.float().to(images.device)
+
+    def _peaks(self, fused: list[torch.Tensor], stride: int, prepared: PreparedTemplates) -> torch.Tensor:
+        """Each scale's refined peak in the caller's px: (B, scales, 3) x, y, score."""
+        peaks = []
         for scores, (h, w) in zip(fused, prepared.sizes):
             row, col, peak = refined_peak(scores)
-            candidates.append(torch.stack([(col * stride + w / 2) / prepared.enlarge,
-                                           (row * stride + h / 2) / prepared.enlarge, peak], -1))
-        candidates = torch.stack(candidates, 1)  # (B, scales, 3)
-        best = candidates[..., 2].argmax(1)
+            peaks.append(torch.stack([(col * stride + w / 2) / prepared.enlarge,
+                                      (row * stride + h / 2) / prepared.enlarge, peak], -1))
+        return torch.stack(peaks, 1)
+
+    def _best_of_scales(self, peaks: torch.Tensor) -> torch.Tensor:
+        """(B, scales, 3) per-scale peaks -> (B, 4) x, y, score of the best scale and the refined sigma."""
+        best = peaks[..., 2].argmax(1)
         index = torch.arange(len(best), device=best.device)
         log_scale = torch.tensor(self.scales, device=best.device).log()
-        sigma = _refined_scale(candidates[..., 2], best, log_scale).exp()
-        return torch.cat([candidates[index, best], sigma[:, None]], -1).float().to(images.device)
+        sigma = _refined_scale(peaks[..., 2], best, log_scale).exp()
+        return torch.cat([peaks[index, best], sigma[:, None]], -1)
+
+    def _ambiguous_places(self, fused: list[torch.Tensor], stride: int,
+                          prepared: PreparedTemplates) -> list[torch.Tensor | None]:
+        """Per image, the best ``candidates`` distinct places (K, 2) x, y in the caller's px if its
+        runner-up peak is ambiguous (``Verification.ambiguity``), else None."""
+        verification = self.verification
+        per_scale = []
+        for scores, (h, w) in zip(fused, prepared.sizes):
+            # local maxima of every scale: 2 x 2 cell maxima that top their 3 x 3 neighbours (a 5 x 5
+            # max-pool on the full grid costs 4x more)
+            pooled, cells = F.max_pool2d(scores[:, None], 2, 2, ceil_mode=True, return_indices=True)
+            local = torch.where(pooled == F.max_pool2d(pooled, 3, 1, 1), pooled, -math.inf).flatten(1)
+            top = local.topk(min(2 * verification.candidates, local.shape[1]), dim=1)
+            cell = cells.flatten(1).gather(1, top.indices)  # flat index on the fine grid
+            width = scores.shape[-1]
+            per_scale.append(torch.stack([((cell % width) * stride + w / 2) / prepared.enlarge,
+                                          ((cell // width) * stride + h / 2) / prepared.enlarge,
+                                          top.values], -1))
+        found = torch.cat(per_scale, 1)  # (B, scales * 2K, 3)
+        found = found.gather(1, found[..., 2].argsort(1, descending=True)[..., None].expand_as(found))
+        places = []
+        for peaks in found.tolist():  # greedy: best first, each new place >= separation_px from the kept ones
+            kept = peaks[:1]
+            for x, y, score in peaks[1:]:
+                if len(kept) == verification.candidates or not math.isfinite(score):
+                    break
+                if all(math.hypot(x - kx, y - ky) >= verification.separation_px for kx, ky, _ in kept):
+                    kept.append((x, y, score))
+            ambiguous = len(kept) > 1 and kept[0][2] > 0 and kept[1][2] > verification.ambiguity * kept[0][2]
+            places.append(torch.tensor([k[:2] for k in kept], device=found.device) if ambiguous else None)
+        return places
+
+    def _verified(self, image: torch.Tensor, places: torch.Tensor, prepared: PreparedTemplates) -> torch.Tensor:
+        """The best peak within ``margin_px`` of one of ``places`` (K, 2) px (of its crop's centre, the
+        place rounded to the coarsest tap's grid: within 2 px at enlarge 2), matched on crops of
+        ``image`` (H, W, 3) with ``prepared`` (one template at the finer resolution): (4,) as
+        ``_best_of_scales``, in the image's px."""
+        verification = self.verification
+        h, w = prepared.template_hw
+        half = math.ceil(max(h, w) * max(self.scales) / 2) + verification.margin_px + verification.context_px
+        padded = F.pad(image.permute(2, 0, 1)[None].float(), (half,) * 4, mode="replicate")[0].to(torch.uint8)
+        # crop k covers image px corners[k] -+ half. Its first pixel sits on the enlarged image's grid of
+        # the coarsest tap, so its cells are those of a pass over the whole enlarged image: a strided
+        # network is not shift invariant, and off that grid an exact copy of the template scored 0.61
+        # instead of 0.76 (a 1 px shift) and its peak moved by 0.5-1.3 px.
+        step = max(1, round(max(self.extractor.taps[k].stride for k in prepared.taps) / prepared.enlarge))
+        corners = (((places - half) / step).round() * step + half).long()
+        crops = torch.stack([padded[:, y:y + 2 * half, x:x + 2 * half] for x, y in corners.tolist()]).permute(0, 2, 3, 1)
+        fused, stride = self.fused_maps(crops, prepared)
+        peaks = []
+        for scores, (th, tw) in zip(fused, prepared.sizes):
+            # the cells whose template centre lies within the margin of the crop's centre: centre (px) =
+            # (cell * stride + side / 2) / enlarge, so cell = ((half +- margin) * enlarge - side / 2) / stride
+            window = [slice(max(0, math.ceil(((half - verification.margin_px) * prepared.enlarge - side / 2) / stride)),
+                            math.floor(((half + verification.margin_px) * prepared.enlarge - side / 2) / stride) + 1)
+                      for side in (th, tw)]
+            row, col, peak = refined_peak(scores[:, window[0], window[1]].contiguous())
+            x = ((col + window[1].start) * stride + tw / 2) / prepared.enlarge + corners[:, 0] - half
+            y = ((row + window[0].start) * stride + th / 2) / prepared.enlarge + corners[:, 1] - half
+            peaks.append(torch.stack([x, y, peak], -1).float())
+        verified = self._best_of_scales(torch.stack(peaks, 1))
+        best = verified[:, 2].argmax()
+        height, width = image.shape[:2]
+        verified[best, 0].clamp_(0, width)
+        verified[best, 1].clamp_(0, height)
+        return verified[best]
 
     def match_prepared(self, images: torch.Tensor, prepared: PreparedTemplates) -> torch.Tensor:
         return self.match_with_scale(images, prepared)[:, :3]

@@ -28,9 +28,11 @@ from pipeline.data.validate import RUNS_LOG
 from pipeline.perception.servo_state import step_state_size
 from pipeline.rl.buffer import ReplayBuffer
 
-RECORDED_DEFAULTS = dict(variant="default", history=0, scale_source="matcher", hncc_taps="0,4.conv.0,7.conv.0")
+RECORDED_DEFAULTS = dict(variant="default", history=0, scale_source="matcher", hncc_taps="0,4.conv.0,7.conv.0",
+                         hncc_verification="none")
 """What a dataset whose run log predates a setting was recorded with (``hncc_taps``: those of
-``hncc_mobilenet_v2`` until its first tap became block 1)."""
+``hncc_mobilenet_v2`` until its first tap became block 1; ``hncc_verification``: none until
+ambiguous peaks were verified)."""
 AT_LEAST = ("history",)
 """Settings whose recorded value may exceed the agent's (``demo_buffer(history=k)`` keeps the last k + 1 steps)."""
 
@@ -76,8 +78,8 @@ def check_demo_settings(root: str | Path, **expected) -> None:
                          + "; record demos with the same --variant and at least this --history (collect_demos.py"
                          + ("; demos of a 3-axis variant recorded before the goal-image scale error must be "
                             "recorded again" if "scale_source" in wrong else "")
-                         + ("; demos recorded with other hncc taps (before block 1 replaced the stem) must "
-                            "be recorded again" if "hncc_taps" in wrong else "")
+                         + ("; demos recorded with another hncc matcher (its taps or its verification of "
+                            "ambiguous peaks) must be recorded again" if any(k.startswith("hncc_") for k in wrong) else "")
                          + "), or train with theirs")
 
 
