@@ -7,7 +7,7 @@
 
 Scenes: writes results.json, table.md, examples.png and config.json into --out (see
 ``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
-{"methods": {NAME: {"match_rate": ..., "ms_per_match": ...}}}. Real pairs (``--pairs``, see
+{"methods": {NAME: {"match_rate": ..., "ms_per_match": ... (median), "ms_per_match_mean": ...}}}. Real pairs (``--pairs``, see
 ``pipeline.perception.real_pairs``): writes results.json, success.png and config.json; prints the
 success AUC over IoU thresholds 0, 0.05, ..., 1, the centre-in-box rate and ms per match per
 method, last line {"methods": {NAME: {"auc": ..., "hit_rate": ..., "ms_per_match": ...}}}.
@@ -63,6 +63,9 @@ class MatchingArgs:
     """Torch device of the CNN matchers."""
     hncc_scales: tuple[float, ...] | None = None
     """Template scales of the hncc_* matchers (default: theirs; 1.0 = no scale search)."""
+    hncc_verify: bool = True
+    """Let the hncc_* matchers verify ambiguous peaks at twice the resolution (``Verification``);
+    --no-hncc-verify matches once, on the first grid only."""
     frames: Path | None = None
     """npz cache of rendered frames: loaded if it exists (and has --scenes frames), else written."""
     examples: int = 8
@@ -93,6 +96,8 @@ def build_matcher(name: str, args, skipped: dict) -> TemplateMatcher | None:
     kwargs = dict(device=args.device) if name.startswith(DEEP_PREFIXES) else {}
     if name.startswith("hncc_") and args.hncc_scales:
         kwargs["scales"] = tuple(args.hncc_scales)
+    if name.startswith("hncc_") and not args.hncc_verify:
+        kwargs["verification"] = None
     try:
         return make_matcher(name, **kwargs)
     except MissingWeightsError as error:
@@ -155,7 +160,8 @@ def main() -> None:
     print(table)
     cnn_first = sorted(predictions, key=lambda n: not n.startswith(DEEP_PREFIXES))
     example_grid(frames, {n: predictions[n] for n in cnn_first}, args.out / "examples.png", args.examples)
-    print(json.dumps({"methods": {n: {"match_rate": round(s["match_rate"], 4), "ms_per_match": round(s["ms_per_match"], 2)}
+    print(json.dumps({"methods": {n: {"match_rate": round(s["match_rate"], 4), "ms_per_match": round(s["ms_per_match"], 2),
+                                      "ms_per_match_mean": round(s["ms_per_match_mean"], 2)}
                                   for n, s in summaries.items()}}))
 
 

@@ -13,6 +13,7 @@ from torch import nn
 from pipeline.perception import MATCHER_NAMES, DeepNCCMatcher, HierarchicalNCCMatcher, make_matcher
 from pipeline.perception.backbones import (BACKBONES, FeatureExtractor, MultiTapExtractor, choose_layer,
                                            layer_geometries, tap_geometry)
+from pipeline.perception.hierarchical import Verification
 from pipeline.perception.ncc import FeatureMapNCC, TemplateSpectra, ncc_map
 from pipeline.perception.weights import (MOBILENET_V2_FILE, MissingWeightsError, checkpoint_path, has_expected_hash,
                                          seed_mobilenet_v2)
@@ -233,12 +234,64 @@ def test_hncc_batched_equals_unbatched_and_broadcasts(hncc):
     assert both.shape == (2, 4) and torch.allclose(both[0], both[1])
 
 
+def look_alike_scene(seed: int, shift: int) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
+    """A textured scene with a template pasted ``shift`` px off the feature grid and a blurred copy of it
+    pasted on the grid elsewhere: (image, template, the exact copy's centre x, y in px)."""
+    image = textured_scene(seed)
+    template = textured_scene(100 + seed)[60:92, 60:92].copy()
+    image[41 + shift:73 + shift, 43 + shift:75 + shift] = template
+    image[170:202, 150:182] = cv2.GaussianBlur(template, (0, 0), 0.8)
+    return image, template, (59.0 + shift, 57.0 + shift)
+
+
+def test_hncc_leaves_a_clear_peak_alone(hncc):
+    unverified = HierarchicalNCCMatcher(hncc.extractor, hncc.weights, hncc.centrings, verification=None)
+    image = textured_scene(4)
+    template = torch.from_numpy(image[101:133, 150:182].copy())[None]
+    prepared = hncc.prepare(template)
+    fused, stride = hncc.fused_maps(torch.from_numpy(image)[None], prepared)
+    assert hncc._ambiguous_places(fused, stride, prepared) == [None]
+    torch.testing.assert_close(hncc.match_with_scale(torch.from_numpy(image)[None], prepared),
+                               unverified.match_with_scale(torch.from_numpy(image)[None], unverified.prepare(template)),
+                               atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("seed, shift", [(3, 1), (4, 3), (6, 1)])
+def test_hncc_verification_finds_the_exact_copy_that_the_coarse_grid_loses(hncc, seed, shift):
+    """Strided features are not shift invariant: off their grid the exact copy scores below a blurred
+    copy on it. At twice the resolution (crops on the finer grid) the exact copy wins, to a pixel."""
+    unverified = HierarchicalNCCMatcher(hncc.extractor, hncc.weights, hncc.centrings, verification=None)
+    image, template, (x, y) = look_alike_scene(seed, shift)
+    image, template = torch.from_numpy(image)[None], torch.from_numpy(template)[None]
+    coarse = unverified.match_with_scale(image, unverified.prepare(template))[0]
+    assert abs(coarse[0] - 166) < 2 and abs(coarse[1] - 186) < 2  # the blurred copy's centre
+    verified = hncc.match_with_scale(image, hncc.prepare(template))[0]
+    assert abs(verified[0] - x) < 1 and abs(verified[1] - y) < 1 and verified[3].log().abs() < 0.1
+
+
+def test_hncc_verification_equals_a_pass_over_the_whole_image_at_its_resolution(hncc):
+    """Crops start on the finer grid of the whole enlarged image, so a verified peak is that of the
+    whole-image pass at every offset of the target (crops off that grid lowered an exact copy's score
+    from 0.76 to 0.61 and moved its peak by up to 1.3 px). What remains is the crops' own channel
+    means ("image" centring): under 0.01 px and 0.01 in score here."""
+    finer = HierarchicalNCCMatcher(hncc.extractor, hncc.weights, ("image",) * 3, verification=None,
+                                   min_template_side=round(32 * hncc.verification.enlarge))
+    for shift in range(4):
+        image, template, _ = look_alike_scene(0, shift)
+        prepared = hncc.prepare(torch.from_numpy(template)[None])
+        whole = finer.match_with_scale(torch.from_numpy(image)[None], finer.prepare(torch.from_numpy(template)[None]))[0]
+        verified = hncc._verified(torch.from_numpy(image), whole[None, :2], prepared.verifiers[0])
+        torch.testing.assert_close(verified, whole, atol=0.02, rtol=0)
+
+
 def test_hncc_refuses_bad_settings():
     with pytest.raises(ValueError, match="one non-negative weight per tap"):
         HierarchicalNCCMatcher(MultiTapExtractor(torchvision.models.mobilenet_v2().features, ("0",), (0,) * 3,
                                                  (1,) * 3), weights=(1.0, 1.0))
     with pytest.raises(ValueError, match="no tap hierarchy"):
         HierarchicalNCCMatcher("resnet18")
+    with pytest.raises(ValueError, match="verification needs >= 2 candidates"):
+        HierarchicalNCCMatcher(verification=Verification(candidates=1))
 
 
 @pytest.mark.gpu

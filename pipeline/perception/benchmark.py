@@ -216,19 +216,21 @@ def summarise(result: dict, frames: Frames, zoom: np.ndarray | None = None) -> d
         px_error_median=float(np.median(error[found])) if found.any() else None,
         px_error_p95=float(np.percentile(error[found], 95)) if found.any() else None,
         px_error_median_hits=float(np.median(error[hits])) if hits.any() else None,
-        ms_per_match=float(np.median(ms)), ms_per_match_p95=float(np.percentile(ms, 95)),
+        ms_per_match=float(np.median(ms)), ms_per_match_mean=float(ms.mean()),
+        ms_per_match_p95=float(np.percentile(ms, 95)),
         breakdown=breakdown)
 
 
 def markdown_table(summaries: dict[str, dict]) -> str:
     """The Table 1 analogue plus the breakdown, as markdown."""
-    lines = ["| method | match rate (%) | 95% Wilson | lost (%) | px error median / p95 | ms/match median / p95 |",
+    lines = ["| method | match rate (%) | 95% Wilson | lost (%) | px error median / p95 | ms/match median / mean / p95 |",
              "|---|---|---|---|---|---|"]
     for name, s in summaries.items():
         low, high = s["wilson95"]
         err = "-" if s["px_error_median"] is None else f"{s['px_error_median']:.1f} / {s['px_error_p95']:.1f}"
         lines.append(f"| {name} | {100 * s['match_rate']:.1f} | {100 * low:.1f}-{100 * high:.1f} | "
-                     f"{100 * s['lost_rate']:.1f} | {err} | {s['ms_per_match']:.1f} / {s['ms_per_match_p95']:.1f} |")
+                     f"{100 * s['lost_rate']:.1f} | {err} | {s['ms_per_match']:.1f} / {s['ms_per_match_mean']:.1f} / "
+                     f"{s['ms_per_match_p95']:.1f} |")
     subset_names = list(next(iter(summaries.values()))["breakdown"])
     lines += ["", "Match rate (%) by subset (n frames):", "",
               "| subset | n | " + " | ".join(summaries) + " |", "|---|---|" + "---|" * len(summaries)]
