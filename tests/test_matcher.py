@@ -235,8 +235,8 @@ def test_hncc_batched_equals_unbatched_and_broadcasts(hncc):
 
 
 def look_alike_scene(seed: int, shift: int) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
-    """A textured scene with a template pasted ``shift`` px off the feature grid and a blurred copy of it
-    pasted on the grid elsewhere: (image, template, the exact copy's centre x, y in px)."""
+    """A textured scene with a template pasted at (43, 41) + ``shift`` px and a copy of it blurred by
+    0.8 px pasted at (150, 170): (image, template, the exact copy's centre x, y in px)."""
     image = textured_scene(seed)
     template = textured_scene(100 + seed)[60:92, 60:92].copy()
     image[41 + shift:73 + shift, 43 + shift:75 + shift] = template
@@ -258,8 +258,8 @@ def test_hncc_leaves_a_clear_peak_alone(hncc):
 
 @pytest.mark.parametrize("seed, shift", [(3, 1), (4, 3), (6, 1)])
 def test_hncc_verification_finds_the_exact_copy_that_the_coarse_grid_loses(hncc, seed, shift):
-    """Strided features are not shift invariant: off their grid the exact copy scores below a blurred
-    copy on it. At twice the resolution (crops on the finer grid) the exact copy wins, to a pixel."""
+    """At stride 2-4 a sharp copy and a blurred one score alike and the blurred one wins here; at
+    twice the resolution (the verification's crops) the exact copy wins, to a pixel."""
     unverified = HierarchicalNCCMatcher(hncc.extractor, hncc.weights, hncc.centrings, verification=None)
     image, template, (x, y) = look_alike_scene(seed, shift)
     image, template = torch.from_numpy(image)[None], torch.from_numpy(template)[None]
