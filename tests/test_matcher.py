@@ -232,6 +232,10 @@ def test_hncc_batched_equals_unbatched_and_broadcasts(hncc):
     prepared = hncc.prepare(torch.from_numpy(templates[:1]))
     both = hncc.match_with_scale(torch.from_numpy(np.stack([images[0], images[0]])), prepared)
     assert both.shape == (2, 4) and torch.allclose(both[0], both[1])
+    image, template, _ = look_alike_scene(3, 1)  # an ambiguous frame: its verification broadcasts too
+    prepared = hncc.prepare(torch.from_numpy(template)[None])
+    both = hncc.match_with_scale(torch.from_numpy(np.stack([textured_scene(5), image])), prepared)
+    torch.testing.assert_close(both[1], hncc.match_with_scale(torch.from_numpy(image)[None], prepared)[0])
 
 
 def look_alike_scene(seed: int, shift: int) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:

@@ -72,6 +72,7 @@ HIERARCHIES = {
     "vgg16": Hierarchy(taps=("3", "18", "20"), weights=(1.0, 2.0, 2.0), centrings=("window", "image", "image")),
 }
 
+
 @dataclass(frozen=True)
 class Verification:
     """When and how ambiguous peaks are matched again at a finer resolution (module docstring).
@@ -224,8 +225,8 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         matches = self._best_of_scales(self._peaks(fused, stride, prepared))
         if self.verification is not None:
             for b, places in enumerate(self._ambiguous_places(fused, stride, prepared)):
-                if places is not None:
-                    matches[b] = self._verified(images[b], places, prepared.verifiers[b])
+                if places is not None:  # one prepared template may serve every image
+                    matches[b] = self._verified(images[b], places, prepared.verifiers[b if prepared.count > 1 else 0])
         return matches.float().to(images.device)
 
     def _peaks(self, fused: list[torch.Tensor], stride: int, prepared: PreparedTemplates) -> torch.Tensor:
