@@ -25,7 +25,8 @@ import _runtime_env  # noqa: F401,E402  (before torch)
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-from pipeline.rl.train import CHECKPOINT, CheckpointError, ResumeMismatchError, TrainConfig, train  # noqa: E402
+from pipeline.rl.train import (CHECKPOINT, CheckpointError, DemoSettingsError, ResumeMismatchError,  # noqa: E402
+                                TrainConfig, train)
 
 
 @dataclass
@@ -67,7 +68,7 @@ def parse_args(argv=None) -> TrainConfig:
 def main(argv=None) -> dict:
     try:
         result = train(parse_args(argv))
-    except (CheckpointError, ResumeMismatchError) as error:
+    except (CheckpointError, ResumeMismatchError, DemoSettingsError) as error:
         sys.exit(f"train_sac: {error}")
     print(json.dumps(result))
     return result

@@ -27,6 +27,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from pipeline.data.validate import RUNS_LOG
 from pipeline.perception.servo_state import step_state_size
 from pipeline.rl.buffer import ReplayBuffer
+from pipeline.rl.train import DemoSettingsError
 
 RECORDED_DEFAULTS = dict(variant="default", history=0, scale_source="matcher", hncc_taps="0,4.conv.0,7.conv.0",
                          hncc_verification="none")
@@ -73,7 +74,7 @@ def check_demo_settings(root: str | Path, **expected) -> None:
     have = {k: recorded.get(k, RECORDED_DEFAULTS.get(k)) for k in expected}
     wrong = {k: (have[k], v) for k, v in expected.items() if (have[k] < v if k in AT_LEAST else have[k] != v)}
     if wrong:
-        raise ValueError(f"the demos at {root} were recorded with other settings than this agent's: "
+        raise DemoSettingsError(f"the demos at {root} were recorded with other settings than this agent's: "
                          + ", ".join(f"{k} {old!r} (demos) vs {new!r} (agent)" for k, (old, new) in wrong.items())
                          + "; record demos with the same --variant and at least this --history (collect_demos.py"
                          + ("; demos of a 3-axis variant recorded before the goal-image scale error must be "

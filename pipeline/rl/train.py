@@ -72,6 +72,10 @@ class ResumeMismatchError(ValueError):
     """A resume asked for settings other than the run's."""
 
 
+class DemoSettingsError(ValueError):
+    """The demos were recorded with other data settings than the agent's (``demos.check_demo_settings``)."""
+
+
 @dataclass
 class WarmStartConfig:
     """What ``bc_warmstart`` adds to SAC (the pretraining step counts are ``SACConfig.bc_steps`` and
