@@ -234,8 +234,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         peaks = []
         for scores, (h, w) in zip(fused, prepared.sizes):
             row, col, peak = refined_peak(scores)
-            peaks.append(torch.stack([(col * stride + w / 2) / prepared.enlarge,
-                                      (row * stride + h / 2) / prepared.enlarge, peak], -1))
+            peaks.append(torch.stack([*_centre_px(row, col, stride, (h, w), prepared.enlarge), peak], -1))
         return torch.stack(peaks, 1)
 
     def _best_of_scales(self, peaks: torch.Tensor) -> torch.Tensor:
@@ -260,8 +259,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
             top = local.topk(min(2 * verification.candidates, local.shape[1]), dim=1)
             cell = cells.flatten(1).gather(1, top.indices)  # flat index on the fine grid
             width = scores.shape[-1]
-            per_scale.append(torch.stack([((cell % width) * stride + w / 2) / prepared.enlarge,
-                                          ((cell // width) * stride + h / 2) / prepared.enlarge,
+            per_scale.append(torch.stack([*_centre_px(cell // width, cell % width, stride, (h, w), prepared.enlarge),
                                           top.values], -1))
         found = torch.cat(per_scale, 1)  # (B, scales * 2K, 3)
         found = found.gather(1, found[..., 2].argsort(1, descending=True)[..., None].expand_as(found))
@@ -302,9 +300,8 @@ class HierarchicalNCCMatcher(TemplateMatcher):
                             math.floor(((half + verification.margin_px) * prepared.enlarge - side / 2) / stride) + 1)
                       for side in (th, tw)]
             row, col, peak = refined_peak(scores[:, window[0], window[1]].contiguous())
-            x = ((col + window[1].start) * stride + tw / 2) / prepared.enlarge + corners[:, 0] - half
-            y = ((row + window[0].start) * stride + th / 2) / prepared.enlarge + corners[:, 1] - half
-            peaks.append(torch.stack([x, y, peak], -1).float())
+            x, y = _centre_px(row + window[0].start, col + window[1].start, stride, (th, tw), prepared.enlarge)
+            peaks.append(torch.stack([x + corners[:, 0] - half, y + corners[:, 1] - half, peak], -1).float())
         verified = self._best_of_scales(torch.stack(peaks, 1))
         best = verified[:, 2].argmax()
         height, width = image.shape[:2]
@@ -314,6 +311,13 @@ class HierarchicalNCCMatcher(TemplateMatcher):
 
     def match_prepared(self, images: torch.Tensor, prepared: PreparedTemplates) -> torch.Tensor:
         return self.match_with_scale(images, prepared)[:, :3]
+
+
+def _centre_px(row: torch.Tensor, col: torch.Tensor, stride: int, size: tuple[int, int],
+               enlarge: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Caller's px (x, y) of the centre of a (h, w) = ``size`` template whose top-left corner lies on
+    fine-grid cell (row, col) (stride px per cell) of an image enlarged by ``enlarge``."""
+    return (col * stride + size[1] / 2) / enlarge, (row * stride + size[0] / 2) / enlarge
 
 
 def _on_fine_grid(scores: torch.Tensor, factor: int, size: tuple[int, int]) -> torch.Tensor:
