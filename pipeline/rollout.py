@@ -139,7 +139,8 @@ def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[S
         if hasattr(policy, "reset"):
             policy.reset(indices, starting)
 
-    start(list(range(min(num_envs, len(pending)))))
+    if pending:
+        start(list(range(min(num_envs, len(pending)))))
     while running:
         action = policy(obs)
         next_obs, reward, terminated, truncated, info = env.step(action)

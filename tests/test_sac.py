@@ -154,6 +154,34 @@ def test_bc_pretraining_imitates_a_linear_expert():
     assert abs(log_std.mean().item() - agent.bc_log_std) < 0.1
 
 
+def test_previous_action_noise_stops_the_clone_copying_its_last_action():
+    """Smooth-expert demos: a(t-1) (state entries 3, 4) is nearly the label a = clip(3 e), so a plain
+    clone may copy it. Probed with a(t-1) opposite to the expert's action, the plain clone follows
+    a(t-1); with ``previous_action_noise`` it follows the error."""
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-0.3, 0.3, (4096, 5)).astype(np.float32)
+    action = linear_expert(obs)
+    obs[:, 3:] = np.clip(action + rng.normal(0, 0.05, action.shape), -1, 1)
+    demos = ReplayBuffer.from_arrays(obs, action, -np.ones(4096), obs, np.zeros(4096), is_demo=True)
+    probe = rng.uniform(-0.3, 0.3, (512, 5)).astype(np.float32)
+    probe[:, 3:] = -linear_expert(probe)
+    miss = {}
+    for noise in (0.0, 0.5):
+        agent = SACAgent(SACConfig(**{**SMALL, "bc_steps": 1500, "previous_action_noise": noise}))
+        agent.pretrain_actor(demos)
+        miss[noise] = float(np.abs(agent.act(probe, deterministic=True) - linear_expert(probe)).mean())
+    assert miss[0.5] < 0.15 and miss[0.0] > 2 * miss[0.5]
+
+
+def test_previous_action_noise_touches_a_prev_only():
+    state = torch.rand(64, 5) * 2 - 1
+    plain = SACAgent(SACConfig(**SMALL))
+    assert plain.actor_input(state) is state
+    noisy = SACAgent(SACConfig(**SMALL, previous_action_noise=0.5)).actor_input(state)
+    assert torch.equal(noisy[:, :3], state[:, :3])
+    assert (noisy[:, 3:] - state[:, 3:]).abs().mean() > 0.2 and noisy[:, 3:].abs().max() <= 1.0
+
+
 REST = np.array([0.02, -0.01], dtype=np.float32)
 """The rest point of a biased expert, normalised (2.6 px, -1.3 px)."""
 

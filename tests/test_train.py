@@ -82,6 +82,15 @@ def snapshot(directory: Path) -> dict:
     return {p.name: p.read_bytes() for p in sorted(directory.iterdir()) if p.is_file()}
 
 
+def test_bc_only_run_with_no_online_episodes_evaluates_the_clone(tmp_path, demos):
+    out = tmp_path / "bc_only"
+    result = train(tiny(out, demos, 0))
+    assert result["online_episodes"] == 0 and 0.0 <= result["eval_success_rate"] <= 1.0
+    assert (out / "agent_bc.pt").stat().st_size > 0
+    recorded = json.loads((out / "config.json").read_text())["agent_config"]  # the agent's, as set from the env
+    assert recorded == json.loads(json.dumps(dataclasses.asdict(SACAgent.load(out / "agent.pt").cfg)))
+
+
 def test_final_error_comparison_pairs_episodes_by_seed():
     """BC beside BC + SAC: medians per controller and the share of seeds each ended closer on."""
     from pipeline.evaluation import final_error_comparison, final_error_table

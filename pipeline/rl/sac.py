@@ -87,6 +87,12 @@ class SACConfig:
     from the env (``servo_state.state_layout``)."""
     previous_action_dims: tuple[int, ...] = (3, 4)
     """State entries holding a(t-1); the training loop sets them from the env."""
+    previous_action_noise: float = 0.0
+    """Std of the Gaussian noise added to a(t-1) (``previous_action_dims``, then clipped to [-1, 1])
+    in every state the actor is trained on (BC, TD3+BC, the Q term); the critics see the state as
+    recorded. Against the copycat shortcut: a smooth expert's a(t) is nearly a(t-1), so a cloned
+    actor learns to repeat its last action, and a fine-tuned one then runs away with a wrong one
+    (docs/design.md, "Fine-tuning on the realistic scenes"). 0: off."""
     reward: Reward = "paper"
     """Reward the critics learn. ``paper``: the env's reward as is (Eq. 4: -1 while ||e|| >= e_thresh,
     else 0); ``precision``: plus ``-precision_weight * ||e(s')|| / e_thresh`` while ||e(s')|| < e_thresh,
@@ -222,16 +228,26 @@ class SACAgent:
         return F.mse_loss(self.critic(batch.obs, batch.action), self.td_target(batch).expand(2, -1),
                           reduction="none").mean(1).sum()
 
+    def actor_input(self, obs: Tensor) -> Tensor:
+        """The state the actor is trained on: ``obs`` with ``previous_action_noise`` on a(t-1)."""
+        if self.cfg.previous_action_noise == 0:
+            return obs
+        dims = list(self.cfg.previous_action_dims)
+        noisy = obs.clone()
+        noise = torch.randn(obs.shape[0], len(dims), generator=self.generator) * self.cfg.previous_action_noise
+        noisy[:, dims] = (obs[:, dims] + noise).clamp(-1.0, 1.0)
+        return noisy
+
     def bc_loss(self, obs: Tensor, action: Tensor) -> Tensor:
         """MSE of the deterministic action to the demo action, plus log-std pulled to ``bc_log_std``."""
-        mean, log_std = self.actor(obs)
+        mean, log_std = self.actor(self.actor_input(obs))
         return F.mse_loss(torch.tanh(mean), action) + ((log_std - self.bc_log_std) ** 2).mean()
 
     def actor_loss(self, batch: Batch) -> tuple[Tensor, Tensor]:
         """E[alpha * log pi(a|s) - min_i Q_i(s, a)], and log pi (detached). With ``bc_weight > 0``
         (TD3+BC, Fujimoto & Gu 2021): that term / mean|Q| + bc_weight * BC MSE on the demo samples.
         With ``goal_rest_weight > 0``: + goal_rest_weight * mean ||tanh(mu)||^2 at the goal at rest."""
-        mean, log_std = self.actor(batch.obs)
+        mean, log_std = self.actor(self.actor_input(batch.obs))
         action, log_prob = sample_tanh_gaussian(mean, log_std, self.generator)
         q = self.critic(batch.obs, action).min(0).values
         loss = (self.alpha * log_prob - q).mean()

@@ -263,8 +263,8 @@ def train(cfg: TrainConfig) -> dict:
                                      seconds=round(time.perf_counter() - t0, 1))
             agent.save(cfg.out / "agent_bc.pt")  # the BC-only baseline
         sampler = MixedSampler(demos, online, cfg.warmstart.demo_fraction)
-    (cfg.out / "config.json").write_text(json.dumps(dict(asdict(cfg), resumes=logs.get("resumes", [])),
-                                                    default=str, indent=2))
+    (cfg.out / "config.json").write_text(json.dumps(dict(asdict(cfg), agent_config=asdict(agent.cfg),
+                                                         resumes=logs.get("resumes", [])), default=str, indent=2))
 
     if not logs["evals"]:
         logs["evals"].append(_eval_row(eval_env, agent, 0, cfg.eval_episodes))
