@@ -224,6 +224,38 @@ def test_goal_rest_term_pulls_the_rest_point_to_the_goal():
     assert drift[10.0] < 0.3 * np.linalg.norm(REST) and drift[10.0] < 0.5 * drift[0.0]
 
 
+def test_prior_term_keeps_the_actor_near_the_clone_on_online_states():
+    """A random critic pulls the fine-tuned actor anywhere on online states; the prior term holds it
+    near the BC actor there."""
+    states = torch.as_tensor(np.random.default_rng(1).uniform(-0.2, 0.2, (256, 5)).astype(np.float32))
+    batch = random_buffer(256).sample(256, torch.Generator().manual_seed(0))
+    drift = {}
+    for weight in (0.0, 10.0):
+        agent = biased_bc_agent(prior_weight=weight)
+        agent.keep_prior()
+        for _ in range(100):
+            agent._step(agent.actor_opt, agent.actor_loss(batch)[0])
+        with torch.no_grad():
+            moved = torch.tanh(agent.actor(states)[0]) - torch.tanh(agent.prior_actor(states)[0])
+        drift[weight] = float(moved.abs().mean())
+    assert drift[0.0] > 0.05 and drift[10.0] < 0.3 * drift[0.0]
+
+
+def test_prior_term_needs_a_kept_prior_and_survives_a_checkpoint(tmp_path):
+    batch = random_buffer(64).sample(64, torch.Generator().manual_seed(0))
+    agent = SACAgent(SACConfig(**SMALL, prior_weight=1.0))
+    with pytest.raises(RuntimeError, match="keep_prior"):
+        agent.actor_loss(batch)
+    agent.keep_prior()
+    agent._step(agent.actor_opt, agent.actor_loss(batch)[0])
+    agent.save(tmp_path / "agent.pt")
+    loaded = SACAgent.load(tmp_path / "agent.pt")
+    assert all(torch.equal(a, b) for a, b in zip(agent.prior_actor.state_dict().values(),
+                                                 loaded.prior_actor.state_dict().values()))
+    first = lambda module: next(iter(module.parameters()))
+    assert not torch.equal(first(loaded.prior_actor), first(loaded.actor))  # the actor moved, the prior did not
+
+
 def test_critic_pretraining_fits_demo_returns():
     """One-step episodes with reward -1: the pretrained Q of demo actions is -1 everywhere."""
     agent = SACAgent(SACConfig(**SMALL, critic_pretrain_steps=300))

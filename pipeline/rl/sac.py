@@ -82,6 +82,10 @@ class SACConfig:
     state moved to the goal at rest (errors and a(t-1) set to 0, the score kept), so the actor's
     rest point stays at the goal while Eq. 4 pays nothing below the threshold (rl/rest_point.py).
     0: off; the warm start sets it (``WarmStartConfig.goal_rest_weight`` in rl/train.py)."""
+    prior_weight: float = 0.0
+    """Weight of the prior term of the fine-tuning actor loss: MSE of tanh(mu(s)) to the warm-start
+    actor's (frozen by ``keep_prior`` after BC) on the online samples of each batch, where the
+    TD3+BC term does not reach. 0: off; the warm start sets it (``WarmStartConfig.prior_weight``)."""
     error_dims: tuple[int, ...] = (0, 1)
     """State entries holding the error to the goal (e_x, e_y[, e_s]); the training loop sets them
     from the env (``servo_state.state_layout``)."""
@@ -185,6 +189,11 @@ class SACAgent:
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.counters = {"bc_steps": 0, "critic_pretrain_steps": 0, "updates": 0, "critic_updates": 0}
         self.rotated_pairs = image_error_pairs(cfg.error_dims, cfg.action_dim) if cfg.mount_rotation_augment else None
+        self.prior_actor: nn.Module | None = None
+
+    def keep_prior(self) -> None:
+        """Freeze a copy of the actor as it is now (after BC) as the prior term's reference."""
+        self.prior_actor = copy.deepcopy(self.actor).requires_grad_(False)
 
     @property
     def alpha(self) -> float:
@@ -247,7 +256,8 @@ class SACAgent:
         """E[alpha * log pi(a|s) - min_i Q_i(s, a)], and log pi (detached). With ``bc_weight > 0``
         (TD3+BC, Fujimoto & Gu 2021): that term / mean|Q| + bc_weight * BC MSE on the demo samples.
         With ``goal_rest_weight > 0``: + goal_rest_weight * mean ||tanh(mu)||^2 at the goal at rest."""
-        mean, log_std = self.actor(self.actor_input(batch.obs))
+        actor_input = self.actor_input(batch.obs)
+        mean, log_std = self.actor(actor_input)
         action, log_prob = sample_tanh_gaussian(mean, log_std, self.generator)
         q = self.critic(batch.obs, action).min(0).values
         loss = (self.alpha * log_prob - q).mean()
@@ -258,6 +268,13 @@ class SACAgent:
         if self.cfg.goal_rest_weight > 0:
             rest = at_goal_at_rest(batch.obs, self.cfg.error_dims, self.cfg.previous_action_dims)
             loss = loss + self.cfg.goal_rest_weight * torch.tanh(self.actor(rest)[0]).pow(2).sum(-1).mean()
+        if self.cfg.prior_weight > 0 and (~batch.is_demo).any():
+            if self.prior_actor is None:
+                raise RuntimeError("prior_weight > 0 needs keep_prior() after the warm start's BC")
+            online = ~batch.is_demo
+            with torch.no_grad():
+                prior = torch.tanh(self.prior_actor(actor_input[online])[0])
+            loss = loss + self.cfg.prior_weight * F.mse_loss(torch.tanh(mean[online]), prior)
         return loss, log_prob.detach()
 
     def alpha_loss(self, log_prob: Tensor) -> Tensor:
@@ -329,7 +346,8 @@ class SACAgent:
                 "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
                 "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
                 "alpha_opt": self.alpha_opt.state_dict(), "generator": self.generator.get_state(),
-                "counters": dict(self.counters)}
+                "counters": dict(self.counters),
+                **({"prior_actor": self.prior_actor.state_dict()} if self.prior_actor is not None else {})}
 
     @classmethod
     def from_state_dict(cls, state: dict, **init_kwargs) -> "SACAgent":
@@ -341,6 +359,9 @@ class SACAgent:
             agent.log_alpha.copy_(state["log_alpha"])
         agent.generator.set_state(state["generator"])
         agent.counters = dict(state["counters"])
+        if "prior_actor" in state:
+            agent.keep_prior()
+            agent.prior_actor.load_state_dict(state["prior_actor"])
         return agent
 
     def save(self, path: str | Path) -> None:

@@ -64,6 +64,12 @@ def sac_config_for_env(sac: SACConfig, env, history: int, **overrides) -> SACCon
                    previous_action_dims=previous_action_dims, **overrides)
 
 
+def warmstart_overrides(warmstart: "WarmStartConfig") -> dict:
+    """The ``SACConfig`` fields that ``warmstart`` sets."""
+    return dict(bc_weight=warmstart.td3_bc_weight, goal_rest_weight=warmstart.goal_rest_weight,
+                prior_weight=warmstart.prior_weight, previous_action_noise=warmstart.previous_action_noise)
+
+
 class CheckpointError(RuntimeError):
     """``checkpoint.pt`` exists but cannot be read."""
 
@@ -92,6 +98,12 @@ class WarmStartConfig:
     ``SACConfig.goal_rest_weight``; 0: off): the actor must command no motion at the goal at rest.
     Eq. 4 pays nothing below the threshold, and without the term fine-tuning let the servo's final
     error grow 2-3x over BC's (docs/design.md, "Fine-tuning precision")."""
+    prior_weight: float = 0.0
+    """Weight of the prior term (becomes ``SACConfig.prior_weight``; 0: off): the actor's action on
+    the online samples of each batch is pulled to the BC actor's, where the TD3+BC term does not reach."""
+    previous_action_noise: float = 0.0
+    """Noise on a(t-1) in the actor's training states (becomes ``SACConfig.previous_action_noise``;
+    0: off), against the clone's copying of its last action."""
 
 
 @dataclass
@@ -228,8 +240,7 @@ def train(cfg: TrainConfig) -> dict:
     env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
     eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
     sac_cfg = sac_config_for_env(cfg.sac, env, cfg.history, seed=cfg.seed,
-                                 **({"bc_weight": cfg.warmstart.td3_bc_weight,
-                                     "goal_rest_weight": cfg.warmstart.goal_rest_weight} if cfg.bc_warmstart else {}))
+                                 **(warmstart_overrides(cfg.warmstart) if cfg.bc_warmstart else {}))
     if pixels:
         sac_cfg = replace(sac_cfg, obs_dim=sac_cfg.obs_dim + cfg.pixels.feature_dim)
     agent_class = PixelSACAgent if pixels else SACAgent
@@ -258,6 +269,8 @@ def train(cfg: TrainConfig) -> dict:
         if not logs["warmstart"]:
             t0 = time.perf_counter()
             bc_loss = agent.pretrain_actor(demo_buffer(cfg.demos, actions="recorded", history=cfg.history))
+            if sac_cfg.prior_weight > 0:
+                agent.keep_prior()
             critic_loss = agent.pretrain_critic(demos)
             logs["warmstart"] = dict(demo_transitions=len(demos), bc_loss=bc_loss, critic_loss=critic_loss,
                                      seconds=round(time.perf_counter() - t0, 1))
