@@ -91,6 +91,17 @@ def test_bc_only_run_with_no_online_episodes_evaluates_the_clone(tmp_path, demos
     assert recorded == json.loads(json.dumps(dataclasses.asdict(SACAgent.load(out / "agent.pt").cfg)))
 
 
+def test_warm_start_settings_differ_by_variant_only_where_left_unset():
+    from pipeline.rl.train import WarmStartConfig, warmstart_overrides
+
+    default = warmstart_overrides(WarmStartConfig(), "default")
+    assert default == dict(bc_weight=2.5, goal_rest_weight=10.0, prior_weight=0.0, previous_action_noise=0.0)
+    realistic = warmstart_overrides(WarmStartConfig(), "realistic")
+    assert realistic["prior_weight"] == 2.5 and realistic["previous_action_noise"] == 0.5
+    assert warmstart_overrides(WarmStartConfig(prior_weight=0.0), "realistic")["prior_weight"] == 0.0
+    assert warmstart_overrides(WarmStartConfig(previous_action_noise=0.2), "default")["previous_action_noise"] == 0.2
+
+
 def test_final_error_comparison_pairs_episodes_by_seed():
     """BC beside BC + SAC: medians per controller and the share of seeds each ended closer on."""
     from pipeline.evaluation import final_error_comparison, final_error_table

@@ -96,7 +96,8 @@ class SACConfig:
     in every state the actor is trained on (BC, TD3+BC, the Q term); the critics see the state as
     recorded. Against the copycat shortcut: a smooth expert's a(t) is nearly a(t-1), so a cloned
     actor learns to repeat its last action, and a fine-tuned one then runs away with a wrong one
-    (docs/design.md, "Fine-tuning on the realistic scenes"). 0: off."""
+    (docs/design.md, "Fine-tuning on the realistic scenes"). 0: off; the warm start sets it
+    (``WarmStartConfig.previous_action_noise`` in rl/train.py)."""
     reward: Reward = "paper"
     """Reward the critics learn. ``paper``: the env's reward as is (Eq. 4: -1 while ||e|| >= e_thresh,
     else 0); ``precision``: plus ``-precision_weight * ||e(s')|| / e_thresh`` while ||e(s')|| < e_thresh,

@@ -64,10 +64,18 @@ def sac_config_for_env(sac: SACConfig, env, history: int, **overrides) -> SACCon
                    previous_action_dims=previous_action_dims, **overrides)
 
 
-def warmstart_overrides(warmstart: "WarmStartConfig") -> dict:
-    """The ``SACConfig`` fields that ``warmstart`` sets."""
-    return dict(bc_weight=warmstart.td3_bc_weight, goal_rest_weight=warmstart.goal_rest_weight,
-                prior_weight=warmstart.prior_weight, previous_action_noise=warmstart.previous_action_noise)
+VARIANT_WARMSTART = {"realistic": dict(prior_weight=2.5, previous_action_noise=0.5)}
+"""Warm-start settings that differ by variant (``WarmStartConfig`` fields left at None). On the
+realistic scenes fine-tuning without them lost 4-12 points of BC's success (docs/design.md,
+"Fine-tuning on the realistic scenes"); elsewhere they are 0, so the default task's runs are unchanged."""
+
+
+def warmstart_overrides(warmstart: "WarmStartConfig", variant: str) -> dict:
+    """The ``SACConfig`` fields that ``warmstart`` sets on ``variant`` (None fields: ``VARIANT_WARMSTART``, else 0)."""
+    by_variant = VARIANT_WARMSTART.get(variant, {})
+    chosen = {name: by_variant.get(name, 0.0) if getattr(warmstart, name) is None else getattr(warmstart, name)
+              for name in ("prior_weight", "previous_action_noise")}
+    return dict(bc_weight=warmstart.td3_bc_weight, goal_rest_weight=warmstart.goal_rest_weight, **chosen)
 
 
 class CheckpointError(RuntimeError):
@@ -98,12 +106,14 @@ class WarmStartConfig:
     ``SACConfig.goal_rest_weight``; 0: off): the actor must command no motion at the goal at rest.
     Eq. 4 pays nothing below the threshold, and without the term fine-tuning let the servo's final
     error grow 2-3x over BC's (docs/design.md, "Fine-tuning precision")."""
-    prior_weight: float = 0.0
-    """Weight of the prior term (becomes ``SACConfig.prior_weight``; 0: off): the actor's action on
-    the online samples of each batch is pulled to the BC actor's, where the TD3+BC term does not reach."""
-    previous_action_noise: float = 0.0
-    """Noise on a(t-1) in the actor's training states (becomes ``SACConfig.previous_action_noise``;
-    0: off), against the clone's copying of its last action."""
+    prior_weight: float | None = None
+    """Weight of the prior term (becomes ``SACConfig.prior_weight``; 0: off; None: 2.5 on the
+    realistic variant, 0 elsewhere): the actor's action on the online samples of each batch is pulled
+    to the BC actor's, where the TD3+BC term does not reach and the critic's action gradient is noise."""
+    previous_action_noise: float | None = None
+    """Std of the noise on a(t-1) in the actor's training states (becomes
+    ``SACConfig.previous_action_noise``; 0: off; None: 0.5 on the realistic variant, 0 elsewhere),
+    so the clone follows the error rather than repeating its last action."""
 
 
 @dataclass
@@ -240,7 +250,7 @@ def train(cfg: TrainConfig) -> dict:
     env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
     eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
     sac_cfg = sac_config_for_env(cfg.sac, env, cfg.history, seed=cfg.seed,
-                                 **(warmstart_overrides(cfg.warmstart) if cfg.bc_warmstart else {}))
+                                 **(warmstart_overrides(cfg.warmstart, cfg.variant) if cfg.bc_warmstart else {}))
     if pixels:
         sac_cfg = replace(sac_cfg, obs_dim=sac_cfg.obs_dim + cfg.pixels.feature_dim)
     agent_class = PixelSACAgent if pixels else SACAgent
