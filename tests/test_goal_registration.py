@@ -125,7 +125,7 @@ def test_demos_and_runs_record_the_hncc_settings_and_demos_from_an_older_hncc_ar
     from pipeline.data.collect import CollectConfig
     from pipeline.perception import matcher_settings
     from pipeline.rl.demos import check_demo_settings
-    from pipeline.rl.train import DemoSettingsError, TrainConfig, run_settings
+    from pipeline.rl.train import DemoSettingsError, TrainConfig, run_settings, train
 
     hncc = matcher_settings("hncc_mobilenet_v2")
     assert hncc["hncc_taps"] == "1,4.conv.0,7.conv.0" and hncc["hncc_verification"] == "3,0.8,2.0,8,16,10.0,image"
@@ -141,5 +141,9 @@ def test_demos_and_runs_record_the_hncc_settings_and_demos_from_an_older_hncc_ar
     (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old | dict(hncc_taps=hncc["hncc_taps"]))]))
     with pytest.raises(DemoSettingsError, match="hncc_verification 'none' .demos. vs '3,0.8.*recorded again"):
         check_demo_settings(tmp_path, **agent)
+    run = tmp_path / "run"
+    with pytest.raises(DemoSettingsError, match="hncc_verification"):  # train() refuses them before it writes
+        train(TrainConfig(variant="realistic", bc_warmstart=True, demos=tmp_path, out=run))
+    assert not run.exists()
     (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old | hncc)]))
     check_demo_settings(tmp_path, **agent)

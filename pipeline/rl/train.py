@@ -239,6 +239,10 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.agent == "pixels" and cfg.bc_warmstart:
         raise ValueError("the pixel agent has no warm start (the demos' images are video, not read into the buffer); "
                          "drop --bc-warmstart or use --agent state")
+    if cfg.bc_warmstart:  # refuse demos of other settings before anything is built or written
+        from pipeline.rl.demos import check_demo_settings  # imports lerobot: only when needed
+        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history,
+                            **scale_settings(variant_action_dim(cfg.variant)), **matcher_settings(cfg.matcher))
     checkpoint = cfg.out / CHECKPOINT
     state = load_checkpoint(checkpoint) if checkpoint.exists() else None
     changes = _resume_changes(cfg, state) if state is not None else {}
@@ -271,9 +275,7 @@ def train(cfg: TrainConfig) -> dict:
         generator = torch.Generator().manual_seed(cfg.seed)
     sampler = online
     if cfg.bc_warmstart:
-        from pipeline.rl.demos import check_demo_settings, demo_buffer  # imports lerobot: only when needed
-        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history, **scale_settings(sac_cfg.action_dim),
-                            **matcher_settings(cfg.matcher))
+        from pipeline.rl.demos import demo_buffer
         # executed actions: consistent (s, a, s') for the critic; BC learns the clean expert labels
         demos = demo_buffer(cfg.demos, history=cfg.history)
         if not logs["warmstart"]:
