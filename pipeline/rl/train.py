@@ -66,8 +66,9 @@ def sac_config_for_env(sac: SACConfig, env, history: int, **overrides) -> SACCon
 
 VARIANT_WARMSTART = {"realistic": dict(prior_weight=2.5, previous_action_noise=0.5)}
 """Warm-start settings that differ by variant (``WarmStartConfig`` fields left at None). On the
-realistic scenes fine-tuning without them lost 4-12 points of BC's success (docs/design.md,
-"Fine-tuning on the realistic scenes"); elsewhere they are 0, so the default task's runs are unchanged."""
+realistic scenes they halved the fine-tuned servo's median final error (0.48-0.59 against 0.80-1.11
+px over 3 seeds) and narrowed its success's spread over seeds (88-92 against 80-96 %; docs/design.md,
+"Stop 23: fine-tuning on the realistic scenes"); elsewhere they are 0, so the default task's runs are unchanged."""
 
 
 def warmstart_overrides(warmstart: "WarmStartConfig", variant: str) -> dict:
