@@ -269,10 +269,10 @@ class SACAgent:
         if self.cfg.goal_rest_weight > 0:
             rest = at_goal_at_rest(batch.obs, self.cfg.error_dims, self.cfg.previous_action_dims)
             loss = loss + self.cfg.goal_rest_weight * torch.tanh(self.actor(rest)[0]).pow(2).sum(-1).mean()
-        if self.cfg.prior_weight > 0 and (~batch.is_demo).any():
+        online = ~batch.is_demo
+        if self.cfg.prior_weight > 0 and online.any():
             if self.prior_actor is None:
                 raise RuntimeError("prior_weight > 0 needs keep_prior() after the warm start's BC")
-            online = ~batch.is_demo
             with torch.no_grad():
                 prior = torch.tanh(self.prior_actor(actor_input[online])[0])
             loss = loss + self.cfg.prior_weight * F.mse_loss(torch.tanh(mean[online]), prior)

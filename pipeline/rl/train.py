@@ -73,10 +73,12 @@ px over 3 seeds) and narrowed its success's spread over seeds (88-92 against 80-
 
 def warmstart_overrides(warmstart: "WarmStartConfig", variant: str) -> dict:
     """The ``SACConfig`` fields that ``warmstart`` sets on ``variant`` (None fields: ``VARIANT_WARMSTART``, else 0)."""
-    by_variant = VARIANT_WARMSTART.get(variant, {})
-    chosen = {name: by_variant.get(name, 0.0) if getattr(warmstart, name) is None else getattr(warmstart, name)
-              for name in ("prior_weight", "previous_action_noise")}
-    return dict(bc_weight=warmstart.td3_bc_weight, goal_rest_weight=warmstart.goal_rest_weight, **chosen)
+    def chosen(name: str) -> float:
+        value = getattr(warmstart, name)
+        return VARIANT_WARMSTART.get(variant, {}).get(name, 0.0) if value is None else value
+
+    return dict(bc_weight=warmstart.td3_bc_weight, goal_rest_weight=warmstart.goal_rest_weight,
+                prior_weight=chosen("prior_weight"), previous_action_noise=chosen("previous_action_noise"))
 
 
 class CheckpointError(RuntimeError):
