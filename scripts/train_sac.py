@@ -26,7 +26,7 @@ import torch  # noqa: E402
 import tyro  # noqa: E402
 
 from pipeline.rl.train import (CHECKPOINT, CheckpointError, DemoSettingsError, ResumeMismatchError,  # noqa: E402
-                                TrainConfig, train)
+                                TrainConfig, shadowed_sac_options, train)
 
 
 @dataclass
@@ -51,6 +51,8 @@ def parse_args(argv=None) -> TrainConfig:
          f"{out} already holds a run: pass --resume to continue it or choose another --out"),
         (args.resume and not (out / CHECKPOINT).exists(), f"--resume: no {CHECKPOINT} in {out}"),
         (args.bc_warmstart and args.agent == "pixels", "--agent pixels has no warm start: drop --bc-warmstart"),
+        (args.bc_warmstart and bool(shadowed_sac_options(args.sac)),
+         "--bc-warmstart sets these SAC options itself: " + "; ".join(shadowed_sac_options(args.sac))),
         (args.sac.mount_features and args.history < 1,
          "--sac.mount-features reads the camera mount from a history: pass --history 1 or more (4 is measured)"),
         (args.agent == "pixels" and (args.sac.mount_features or args.sac.mount_rotation_augment),

@@ -102,6 +102,21 @@ def test_warm_start_settings_differ_by_variant_only_where_left_unset():
     assert warmstart_overrides(WarmStartConfig(previous_action_noise=0.2), "default")["previous_action_noise"] == 0.2
 
 
+def test_sac_options_that_the_warm_start_sets_are_refused_with_its_own_option(tmp_path, demos):
+    import train_sac
+
+    out = tmp_path / "shadowed"
+    cfg = dataclasses.replace(tiny(out, demos, 1), sac=SACConfig(prior_weight=1.0, bc_weight=0.5))
+    with pytest.raises(ValueError, match="--warmstart.prior-weight") as error:
+        train(cfg)
+    assert "--warmstart.td3-bc-weight" in str(error.value) and "goal-rest" not in str(error.value)
+    assert not out.exists()
+    argv = ["--bc-warmstart", "--demos", str(demos), "--out", str(out), "--sac.previous-action-noise", "0.3"]
+    with pytest.raises(SystemExit, match="--warmstart.previous-action-noise"):
+        train_sac.parse_args(argv)
+    assert train_sac.parse_args(argv[:-2]).sac == SACConfig()  # defaults alone pass
+
+
 def test_final_error_comparison_pairs_episodes_by_seed():
     """BC beside BC + SAC: medians per controller and the share of seeds each ended closer on."""
     from pipeline.evaluation import final_error_comparison, final_error_table

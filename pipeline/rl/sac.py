@@ -69,8 +69,8 @@ class SACConfig:
     target_entropy: float | None = None
     """Target policy entropy (nats); None: -action_dim."""
     bc_weight: float = 0.0
-    """TD3+BC term on the demo samples of a batch (0: plain SAC); the warm start sets it
-    (``WarmStartConfig.td3_bc_weight`` in rl/train.py)."""
+    """TD3+BC term on the demo samples of a batch (0: plain SAC); the warm start sets it and refuses
+    another value here (``WarmStartConfig.td3_bc_weight`` in rl/train.py)."""
     actor_warmup_updates: int = 200
     """The first ``update`` calls train the critics only."""
     bc_steps: int = 2000
@@ -81,11 +81,13 @@ class SACConfig:
     """Weight of the goal-rest term of the fine-tuning actor loss: ||tanh(mu(s))||^2 on every batch
     state moved to the goal at rest (errors and a(t-1) set to 0, the score kept), so the actor's
     rest point stays at the goal while Eq. 4 pays nothing below the threshold (rl/rest_point.py).
-    0: off; the warm start sets it (``WarmStartConfig.goal_rest_weight`` in rl/train.py)."""
+    0: off; the warm start sets it and refuses another value here (``WarmStartConfig.goal_rest_weight``
+    in rl/train.py)."""
     prior_weight: float = 0.0
     """Weight of the prior term of the fine-tuning actor loss: MSE of tanh(mu(s)) to the warm-start
     actor's (frozen by ``keep_prior`` after BC) on the online samples of each batch, where the
-    TD3+BC term does not reach. 0: off; the warm start sets it (``WarmStartConfig.prior_weight``)."""
+    TD3+BC term does not reach. 0: off; the warm start sets it and refuses another value here
+    (``WarmStartConfig.prior_weight``)."""
     error_dims: tuple[int, ...] = (0, 1)
     """State entries holding the error to the goal (e_x, e_y[, e_s]); the training loop sets them
     from the env (``servo_state.state_layout``)."""
@@ -97,7 +99,7 @@ class SACConfig:
     recorded. Against the copycat shortcut: a smooth expert's a(t) is nearly a(t-1), so a cloned
     actor learns to repeat its last action, and a fine-tuned one then runs away with a wrong one
     (docs/design.md, "Fine-tuning on the realistic scenes"). 0: off; the warm start sets it
-    (``WarmStartConfig.previous_action_noise`` in rl/train.py)."""
+    and refuses another value here (``WarmStartConfig.previous_action_noise`` in rl/train.py)."""
     reward: Reward = "paper"
     """Reward the critics learn. ``paper``: the env's reward as is (Eq. 4: -1 while ||e|| >= e_thresh,
     else 0); ``precision``: plus ``-precision_weight * ||e(s')|| / e_thresh`` while ||e(s')|| < e_thresh,

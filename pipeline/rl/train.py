@@ -71,14 +71,26 @@ px over 3 seeds) and narrowed its success's spread over seeds (88-92 against 80-
 "Stop 23: fine-tuning on the realistic scenes"); elsewhere they are 0, so the default task's runs are unchanged."""
 
 
+WARMSTART_FIELDS = {"bc_weight": "td3_bc_weight", "goal_rest_weight": "goal_rest_weight",
+                    "prior_weight": "prior_weight", "previous_action_noise": "previous_action_noise"}
+"""Each ``SACConfig`` field that the warm start sets, and the ``WarmStartConfig`` field that sets it."""
+
+
 def warmstart_overrides(warmstart: "WarmStartConfig", variant: str) -> dict:
     """The ``SACConfig`` fields that ``warmstart`` sets on ``variant`` (None fields: ``VARIANT_WARMSTART``, else 0)."""
-    def chosen(name: str) -> float:
+    overrides = {}
+    for sac_field, name in WARMSTART_FIELDS.items():
         value = getattr(warmstart, name)
-        return VARIANT_WARMSTART.get(variant, {}).get(name, 0.0) if value is None else value
+        overrides[sac_field] = VARIANT_WARMSTART.get(variant, {}).get(name, 0.0) if value is None else value
+    return overrides
 
-    return dict(bc_weight=warmstart.td3_bc_weight, goal_rest_weight=warmstart.goal_rest_weight,
-                prior_weight=chosen("prior_weight"), previous_action_noise=chosen("previous_action_noise"))
+
+def shadowed_sac_options(sac: SACConfig) -> list[str]:
+    """The ``--sac.*`` options set away from their defaults that a warm start would overwrite, each
+    named with the ``--warmstart.*`` option that sets it instead."""
+    default = SACConfig()
+    return [f"--sac.{field.replace('_', '-')} (set --warmstart.{name.replace('_', '-')} instead)"
+            for field, name in WARMSTART_FIELDS.items() if getattr(sac, field) != getattr(default, field)]
 
 
 class CheckpointError(RuntimeError):
@@ -242,6 +254,8 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.agent == "pixels" and cfg.bc_warmstart:
         raise ValueError("the pixel agent has no warm start (the demos' images are video, not read into the buffer); "
                          "drop --bc-warmstart or use --agent state")
+    if cfg.bc_warmstart and shadowed_sac_options(cfg.sac):
+        raise ValueError("the warm start sets these SAC options itself: " + "; ".join(shadowed_sac_options(cfg.sac)))
     if cfg.bc_warmstart:  # refuse demos of other settings before anything is built or written
         from pipeline.rl.demos import check_demo_settings  # imports lerobot: only when needed
         check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history,
