@@ -91,6 +91,15 @@ def evaluate(env, policy: Policy, num_episodes: int, seed_offset: int = EVAL_SEE
     return summarize(episodes), episodes
 
 
+def ibvs_actions(episode: Episode, gain: float = 10.0) -> np.ndarray:
+    """(T, A) actions of the IBVS law (``proportional_policy`` on the matcher error) on the states
+    an episode's policy saw (``Episode.states``), step by step: the reference its actions are drawn
+    against (``viz.save_action_trace``)."""
+    actions = np.stack(episode.actions)
+    law = proportional_policy(gain, error_key="matcher", action_dim=actions.shape[1])
+    return law({"state": torch.from_numpy(np.stack(episode.states))}).numpy()
+
+
 def controller_factory(name: str, checkpoint: Path | None = None, ibvs_gain: float = 10.0, trim: bool = False):
     """``env -> Policy`` for ``make_controller``, picklable, for Ray workers that build their own env."""
     return partial(_controller_on, name, checkpoint, ibvs_gain, trim)

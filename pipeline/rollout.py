@@ -51,6 +51,12 @@ class Episode:
     matched_px: list = field(default_factory=list)
     """With ``record``: matcher peak (x, y) in pixels per recorded image (servo env only)."""
     scores: list = field(default_factory=list)
+    states: list = field(default_factory=list)
+    """Servo env, every episode: the policy state s (obs["state"] row) before each action."""
+    actions: list = field(default_factory=list)
+    """Servo env, every episode: the action (action_dim,) of each step, in [-1, 1]."""
+    px_errors: list = field(default_factory=list)
+    """Servo env, every episode: ||true error|| (px) after each step."""
     template: np.ndarray | None = None
     final_obs: dict | None = None
     """With ``keep_final_obs``: this env's last observation (leading dim 1, copied)."""
@@ -154,6 +160,10 @@ def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[S
                         next_obs)
             if on_step is not None:
                 on_step(step)
+            if "matched_px" in obs:  # the servo env's trace: what the policy saw and did (viz.save_action_trace)
+                episode.states.append(obs["state"][i].cpu().numpy())
+                episode.actions.append(action[i].cpu().numpy())
+                episode.px_errors.append(float(info["px_error"][i]))
             if i in recording:
                 _record(episode, next_obs, i)
             if step.done or (max_steps is not None and episode.length >= max_steps):

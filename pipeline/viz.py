@@ -127,3 +127,39 @@ def save_psi_plot(path: Path, rows_by_controller: dict[str, list[dict]], title: 
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return Path(path)
+
+
+def save_action_trace(path: Path, actions: np.ndarray, reference: np.ndarray, px_errors: np.ndarray,
+                      threshold_px: float, title: str = "") -> Path:
+    """One episode, step by step: per action axis the policy's action a(t) against the IBVS law's
+    action on the same matcher state (``reference``), and below the true error ||e|| (px, log axis)
+    with the success threshold. A policy that repeats its last action (the copycat of cloning from
+    histories) holds its line while the law's turns.
+
+    actions, reference: (T, A) in [-1, 1] (x, y[, z] of the camera's velocity command);
+    px_errors: (T,) after each step."""
+    steps = np.arange(len(actions))
+    axis_names = ("x", "y", "z")[:actions.shape[1]]
+    fig, axes = plt.subplots(len(axis_names) + 1, 1, figsize=(7, 1.7 * (len(axis_names) + 1) + 0.6), sharex=True)
+    for k, (ax, name) in enumerate(zip(axes, axis_names)):
+        ax.plot(steps, actions[:, k], color="C0", label="policy a(t)")
+        ax.plot(steps, reference[:, k], "--", color="C1", label="IBVS law on the same state")
+        ax.axhline(0, color="grey", lw=0.6)
+        ax.set_ylim(-1.08, 1.08)
+        ax.set_ylabel(f"a_{name}")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[-1].semilogy(steps, np.maximum(px_errors, 1e-2), color="C3")
+    axes[-1].axhline(threshold_px, ls=":", color="grey", label=f"threshold {threshold_px:.1f} px")
+    axes[-1].set_ylabel("||e|| (px)")
+    axes[-1].set_xlabel("step (10 Hz)")
+    axes[-1].legend(fontsize=8, loc="upper right")
+    axes[-1].grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -10,8 +10,10 @@ For each controller: success rate, median final pixel error, median steps to thr
 return; then the final pixel errors side by side (median, quartiles, and the share of episodes
 that ended closer to the goal than --reference did on the same seed; default reference: the first
 checkpoint, e.g. BC beside BC + SAC). Writes results.json, final_error.json, results.md (both
-tables), episodes.csv (one row per controller and episode) and a servoing strip per controller
-(first episode, the matcher's peak marked) to --out; prints one JSON line per controller, one
+tables), episodes.csv (one row per controller and episode), a servoing strip per controller
+(first episode, the matcher's peak marked) and an action trace per controller (actions_NAME.png:
+its first failed episode, else the first; per axis its action beside the IBVS law's on the same
+matcher state, and the true pixel error) to --out; prints one JSON line per controller, one
 with the final-error comparison, the last line being all summaries together. With ``--by-psi``
 (uncalibrated variants) the episodes are also binned by the camera mount's |psi| (30 deg bins):
 by_psi.json, by_psi.md and by_psi.png (success rate and median steps to threshold against |psi|),
@@ -34,14 +36,15 @@ import tyro  # noqa: E402
 
 from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_table, controller_factory,  # noqa: E402
                                  evaluate, evaluate_on_ray, final_error_comparison, final_error_table,
-                                 make_controller, markdown_table)
+                                 ibvs_actions, make_controller, markdown_table)
 from pipeline.perception import MatcherName  # noqa: E402
 from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, SCALE_SOURCES  # noqa: E402
 from pipeline.distributed import with_ray_default  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
-from pipeline.viz import pick_frames, save_psi_plot, save_servo_strip  # noqa: E402
+from pipeline.rollout import Episode  # noqa: E402
+from pipeline.viz import pick_frames, save_action_trace, save_psi_plot, save_servo_strip  # noqa: E402
 from tasks import Variant  # noqa: E402
-from tasks.visual_servo import CONTROL_MODES, UNCALIBRATED_VARIANTS  # noqa: E402
+from tasks.visual_servo import CONTROL_MODES, UNCALIBRATED_VARIANTS, UR5eVisualServoEnv  # noqa: E402
 from tasks.ur5e import WRIST_CAMERA_SIZE  # noqa: E402
 
 
@@ -116,6 +119,16 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     return args, checkpoints, controllers
 
 
+def save_action_picture(path: Path, name: str, episodes: list[Episode], ibvs_gain: float) -> Path:
+    """``viz.save_action_trace`` of the first failed episode (else the first): the controller's
+    actions beside the IBVS law's on the same matcher states."""
+    episode = next((e for e in episodes if not e.success), episodes[0])
+    outcome = "success" if episode.success else f"failed, final error {episode.final_px_error:.1f} px"
+    return save_action_trace(path, np.stack(episode.actions), ibvs_actions(episode, ibvs_gain),
+                             np.array(episode.px_errors), UR5eVisualServoEnv.E_THRESH * WRIST_CAMERA_SIZE / 2,
+                             title=f"{name}, seed {episode.seed} ({outcome})")
+
+
 def main(argv=None) -> dict:
     args, checkpoints, controllers = parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -157,6 +170,7 @@ def main(argv=None) -> dict:
                              (WRIST_CAMERA_SIZE / 2, WRIST_CAMERA_SIZE / 2), [first.true_px[i] for i in idx],
                              matched_px=[first.matched_px[i] for i in idx], scores=[first.scores[i] for i in idx],
                              title=f"{name}, seed {first.seed}")
+            save_action_picture(args.out / f"actions_{name}.png", name, episodes, args.ibvs_gain)
             print(json.dumps({"controller": name, **summary}))
     finally:
         if env is not None:

@@ -66,3 +66,23 @@ def test_factory_rejects_bad_arguments():
         make_servo_env(sim_backend="mujoco")
     with pytest.raises(ValueError, match="variant"):
         make_servo_env(variant="photoreal")
+
+
+def test_episode_trace_aligns_each_state_with_the_action_taken_on_it(single, tmp_path):
+    import sys
+    from pathlib import Path
+
+    from pipeline.evaluation import ibvs_actions
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import evaluate
+
+    ibvs = run_episode(single, proportional_policy(7.0, error_key="matcher"), 6)
+    assert len(ibvs.states) == len(ibvs.actions) == len(ibvs.px_errors) == ibvs.length
+    np.testing.assert_allclose(ibvs_actions(ibvs, 7.0), np.stack(ibvs.actions), atol=1e-6)  # its own law
+    assert ibvs.px_errors[-1] == pytest.approx(ibvs.final_px_error)
+    torch.manual_seed(0)
+    wandering = run_episode(single, lambda obs: torch.rand(1, 2) * 2 - 1, 6, max_steps=8)
+    assert np.abs(ibvs_actions(wandering, 7.0) - np.stack(wandering.actions)).max() > 0.1
+    picture = evaluate.save_action_picture(tmp_path / "actions.png", "random", [wandering, ibvs], 7.0)
+    assert picture.stat().st_size > 10_000  # the failed (first) episode drawn
