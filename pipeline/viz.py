@@ -13,6 +13,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def _saved(fig, path: Path, dpi: int = 110) -> Path:
+    """Lay out ``fig``, write it to ``path`` (folders made) and close it."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def save_servo_strip(path: Path, frames: Sequence[np.ndarray], steps: Sequence[int], template: np.ndarray,
                      desired_px: tuple[float, float], true_px: Sequence[np.ndarray],
                      matched_px: Sequence[np.ndarray] | None = None, scores: Sequence[float] | None = None,
@@ -38,12 +48,7 @@ def save_servo_strip(path: Path, frames: Sequence[np.ndarray], steps: Sequence[i
         ax.set_yticks([])
     legend = "+ desired   o true target" + ("   x match" if matched_px is not None else "")
     fig.suptitle(f"{title}    {legend}" if title else legend, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _saved(fig, path)
 
 
 def pick_frames(num_frames: int, count: int = 6) -> list[int]:
@@ -66,10 +71,7 @@ def save_training_plots(out: Path, episodes: list[dict], evals: list[dict], titl
         ax.set_ylabel(ylabel)
         ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(out / name, dpi=110)
-        plt.close(fig)
-        paths.append(out / name)
+        paths.append(_saved(fig, out / name))
 
     if episodes:
         x = np.array([e["episode"] for e in episodes])
@@ -123,10 +125,7 @@ def save_psi_plot(path: Path, rows_by_controller: dict[str, list[dict]], title: 
     ax_success.legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return _saved(fig, path, dpi=120)
 
 
 def save_action_trace(path: Path, actions: np.ndarray, reference: np.ndarray, px_errors: np.ndarray,
@@ -157,9 +156,4 @@ def save_action_trace(path: Path, actions: np.ndarray, reference: np.ndarray, px
     axes[-1].grid(alpha=0.3)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _saved(fig, path)
