@@ -25,6 +25,8 @@ import _runtime_env  # noqa: F401,E402  (before torch)
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
+from tasks.visual_servo import UNCALIBRATED_VARIANTS  # noqa: E402
+
 from pipeline.rl.train import (CHECKPOINT, CheckpointError, DemoSettingsError, ResumeMismatchError,  # noqa: E402
                                 TrainConfig, shadowed_sac_options, train)
 
@@ -55,8 +57,12 @@ def parse_args(argv=None) -> TrainConfig:
          "--bc-warmstart sets these SAC options itself: " + "; ".join(shadowed_sac_options(args.sac))),
         (args.sac.mount_features and args.history < 1,
          "--sac.mount-features reads the camera mount from a history: pass --history 1 or more (4 is measured)"),
-        (args.agent == "pixels" and (args.sac.mount_features or args.sac.mount_rotation_augment),
-         "--agent pixels has no matcher state: drop --sac.mount-features / --sac.mount-rotation-augment"),
+        (args.agent == "pixels" and (args.sac.mount_features or args.sac.mount_rotation_augment
+                                     or args.sac.image_rotation_augment),
+         "--agent pixels has no matcher state: drop --sac.mount-features / --sac.*-rotation-augment"),
+        (args.sac.image_rotation_augment and args.variant in UNCALIBRATED_VARIANTS,
+         f"--sac.image-rotation-augment assumes a calibrated camera, and --variant {args.variant} hides its mount: "
+         "use --sac.mount-rotation-augment"),
         (args.bc_warmstart and (args.demos is None or not (args.demos / "meta" / "info.json").is_file()),
          f"--demos {args.demos} is not a LeRobot dataset; record one with scripts/collect_demos.py"),
     ) if failed]

@@ -182,6 +182,45 @@ def test_previous_action_noise_touches_a_prev_only():
     assert (noisy[:, 3:] - state[:, 3:]).abs().mean() > 0.2 and noisy[:, 3:].abs().max() <= 1.0
 
 
+def test_image_rotation_augment_lets_demos_of_one_quadrant_teach_every_direction():
+    """Demos of the linear law a = 3 e with e in the first quadrant only (e_x, e_y > 0): a plain
+    clone is wrong for errors in the opposite quadrant; turned with its actions, it follows the law."""
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(0, 0.3, (4096, 5)).astype(np.float32)
+    obs[:, 3:] = rng.uniform(-1, 1, (4096, 2))
+    demos = ReplayBuffer.from_arrays(obs, linear_expert(obs), -np.ones(4096), obs, np.zeros(4096), is_demo=True)
+    probe = -rng.uniform(0.05, 0.3, (512, 5)).astype(np.float32)
+    miss = {}
+    for augment in (False, True):
+        agent = SACAgent(SACConfig(**{**SMALL, "bc_steps": 1500, "image_rotation_augment": augment}))
+        agent.pretrain_actor(demos)
+        miss[augment] = float(np.abs(agent.act(probe, deterministic=True) - linear_expert(probe)).mean())
+    assert miss[True] < 0.15 and miss[False] > 2 * miss[True]
+
+
+def test_image_rotation_turns_errors_previous_and_next_action_by_one_angle():
+    from pipeline.rl.augment import image_plane_pairs, rotate_image_errors
+    from pipeline.rl.buffer import Batch
+    from pipeline.perception.servo_state import state_layout
+
+    error_dims, previous_action_dims = state_layout(3)  # (e_x, e_y, gamma, e_s, a_x, a_y, a_z)
+    pairs = image_plane_pairs(error_dims, previous_action_dims, 3)
+    assert pairs.tolist() == [[0, 1], [4, 5]]
+    batch = Batch(obs=torch.randn(64, 7), action=torch.randn(64, 3), reward=torch.randn(64),
+                  next_obs=torch.randn(64, 7), terminated=torch.zeros(64), is_demo=torch.zeros(64, dtype=torch.bool))
+    out = rotate_image_errors(batch, pairs, torch.Generator().manual_seed(0), turn_action=True)
+    angle = lambda v: torch.atan2(v[:, 1], v[:, 0])  # noqa: E731
+    turns = [torch.remainder(angle(after[:, list(p)]) - angle(before[:, list(p)]), 2 * torch.pi)
+             for before, after in ((batch.obs, out.obs), (batch.next_obs, out.next_obs)) for p in pairs.tolist()]
+    turns.append(torch.remainder(angle(out.action) - angle(batch.action), 2 * torch.pi))
+    for turn in turns[1:]:
+        torch.testing.assert_close(turn, turns[0], atol=1e-4, rtol=0)
+    torch.testing.assert_close(out.obs[:, [2, 3, 6]], batch.obs[:, [2, 3, 6]])
+    torch.testing.assert_close(out.action[:, 2], batch.action[:, 2])
+    with pytest.raises(ValueError, match="choose one"):
+        SACAgent(SACConfig(**SMALL, image_rotation_augment=True, mount_rotation_augment=True))
+
+
 REST = np.array([0.02, -0.01], dtype=np.float32)
 """The rest point of a biased expert, normalised (2.6 px, -1.3 px)."""
 

@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pipeline.rl.augment import image_error_pairs, rotate_image_errors
+from pipeline.rl.augment import image_error_pairs, image_plane_pairs, rotate_image_errors
 from pipeline.rl.buffer import Batch
 from pipeline.rl.mount_features import NUM_FEATURES as NUM_MOUNT_FEATURES, MountFeatures
 from pipeline.rl.rest_point import at_goal_at_rest
@@ -115,6 +115,11 @@ class SACConfig:
     """Turn the image errors of every sampled transition (BC, critic and actor batches) by a random
     angle about the image centre, as a random camera mount would (``pipeline.rl.augment``; for the
     uncalibrated variants, where psi is unknown; off: batches as sampled)."""
+    image_rotation_augment: bool = False
+    """Turn the image errors, a(t-1) and the action of every sampled transition together by a
+    random angle about the optical axis (``augment.image_plane_pairs``; calibrated variants, where
+    the servo law is rotation equivariant: each demo then stands for every direction of approach).
+    Not with ``mount_rotation_augment``. Off: batches as sampled."""
     seed: int = 0
     """Network initialisation and sampling seed; the training loop sets it from --seed."""
 
@@ -191,7 +196,12 @@ class SACAgent:
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.counters = {"bc_steps": 0, "critic_pretrain_steps": 0, "updates": 0, "critic_updates": 0}
-        self.rotated_pairs = image_error_pairs(cfg.error_dims, cfg.action_dim) if cfg.mount_rotation_augment else None
+        if cfg.mount_rotation_augment and cfg.image_rotation_augment:
+            raise ValueError("mount_rotation_augment turns the errors alone (unknown mount), image_rotation_augment "
+                             "turns errors and actions (calibrated camera): choose one")
+        self.rotated_pairs = (image_error_pairs(cfg.error_dims, cfg.action_dim) if cfg.mount_rotation_augment else
+                              image_plane_pairs(cfg.error_dims, cfg.previous_action_dims, cfg.action_dim)
+                              if cfg.image_rotation_augment else None)
         self.prior_actor: nn.Module | None = None
 
     def keep_prior(self) -> None:
@@ -301,11 +311,12 @@ class SACAgent:
         return loss
 
     def sample(self, sampler: Sampler) -> Batch:
-        """One training batch from ``sampler`` (mount-rotation augmented with ``mount_rotation_augment``)."""
+        """One training batch from ``sampler`` (rotation augmented with ``mount_rotation_augment`` or
+        ``image_rotation_augment``)."""
         batch = sampler.sample(self.cfg.batch_size, self.generator)
         if self.rotated_pairs is None:
             return batch
-        return rotate_image_errors(batch, self.rotated_pairs, self.generator)
+        return rotate_image_errors(batch, self.rotated_pairs, self.generator, turn_action=self.cfg.image_rotation_augment)
 
     def update(self, sampler: Sampler) -> dict[str, float]:
         """One SAC step: ``utd_ratio`` critic updates on fresh batches, then one actor and one
