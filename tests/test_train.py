@@ -117,6 +117,17 @@ def test_sac_options_that_the_warm_start_sets_are_refused_with_its_own_option(tm
     assert train_sac.parse_args(argv[:-2]).sac == SACConfig()  # defaults alone pass
 
 
+def test_image_rotation_is_refused_where_the_camera_mount_is_unknown(tmp_path):
+    import train_sac
+
+    for variant in ("uncalibrated", "hard"):
+        with pytest.raises(SystemExit, match="--sac.mount-rotation-augment"):
+            train_sac.parse_args(["--variant", variant, "--sac.image-rotation-augment", "--out", str(tmp_path / "r")])
+    assert train_sac.parse_args(["--variant", "realistic", "--sac.image-rotation-augment",
+                                 "--out", str(tmp_path / "r")]).sac.image_rotation_augment
+    assert not (tmp_path / "r").exists()
+
+
 def test_final_error_comparison_pairs_episodes_by_seed():
     """BC beside BC + SAC: medians per controller and the share of seeds each ended closer on."""
     from pipeline.evaluation import final_error_comparison, final_error_table
