@@ -46,6 +46,7 @@ class TrainArgs(TrainConfig):
 def parse_args(argv=None) -> TrainConfig:
     args = tyro.cli(TrainArgs, args=argv, description=__doc__)
     out = args.out
+    shadowed = shadowed_sac_options(args.sac) if args.bc_warmstart else []
     problems = [message for failed, message in (
         (args.online_episodes < 0, "--online-episodes must be >= 0"),
         (args.num_envs < 1, "--num-envs must be >= 1"),
@@ -53,8 +54,7 @@ def parse_args(argv=None) -> TrainConfig:
          f"{out} already holds a run: pass --resume to continue it or choose another --out"),
         (args.resume and not (out / CHECKPOINT).exists(), f"--resume: no {CHECKPOINT} in {out}"),
         (args.bc_warmstart and args.agent == "pixels", "--agent pixels has no warm start: drop --bc-warmstart"),
-        (args.bc_warmstart and bool(shadowed_sac_options(args.sac)),
-         "--bc-warmstart sets these SAC options itself: " + "; ".join(shadowed_sac_options(args.sac))),
+        (bool(shadowed), "--bc-warmstart sets these SAC options itself: " + "; ".join(shadowed)),
         (args.sac.mount_features and args.history < 1,
          "--sac.mount-features reads the camera mount from a history: pass --history 1 or more (4 is measured)"),
         (args.agent == "pixels" and (args.sac.mount_features or args.sac.mount_rotation_augment

@@ -41,8 +41,8 @@ def rotate_image_errors(batch: Batch, pairs: Tensor, generator: torch.Generator,
         out = values.clone()
         out[:, pairs[:, 0]], out[:, pairs[:, 1]] = cos * x - sin * y, sin * x + cos * y
         return out
-    turned_batch = batch._replace(obs=turned(batch.obs, pairs), next_obs=turned(batch.next_obs, pairs))
-    return turned_batch._replace(action=turned(batch.action, torch.tensor([[0, 1]]))) if turn_action else turned_batch
+    action = turned(batch.action, torch.tensor([[0, 1]])) if turn_action else batch.action
+    return batch._replace(obs=turned(batch.obs, pairs), next_obs=turned(batch.next_obs, pairs), action=action)
 
 
 def image_plane_pairs(error_dims: tuple[int, ...], previous_action_dims: tuple[int, ...], action_dim: int) -> Tensor:

@@ -254,8 +254,9 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.agent == "pixels" and cfg.bc_warmstart:
         raise ValueError("the pixel agent has no warm start (the demos' images are video, not read into the buffer); "
                          "drop --bc-warmstart or use --agent state")
-    if cfg.bc_warmstart and shadowed_sac_options(cfg.sac):
-        raise ValueError("the warm start sets these SAC options itself: " + "; ".join(shadowed_sac_options(cfg.sac)))
+    shadowed = shadowed_sac_options(cfg.sac) if cfg.bc_warmstart else []
+    if shadowed:
+        raise ValueError("the warm start sets these SAC options itself: " + "; ".join(shadowed))
     if cfg.bc_warmstart:  # refuse demos of other settings before anything is built or written
         from pipeline.rl.demos import check_demo_settings  # imports lerobot: only when needed
         check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history,
