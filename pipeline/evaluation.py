@@ -100,6 +100,20 @@ def ibvs_actions(episode: Episode, gain: float = 10.0) -> np.ndarray:
     return law({"state": torch.from_numpy(np.stack(episode.states))}).numpy()
 
 
+def save_action_picture(path: Path, name: str, episodes: list[Episode], ibvs_gain: float = 10.0) -> Path:
+    """``viz.save_action_trace`` of the first failed episode (else the first): the controller's
+    actions beside the IBVS law's on the same matcher states, and the true error (px)."""
+    from pipeline.viz import save_action_trace
+    from tasks.ur5e import WRIST_CAMERA_SIZE
+    from tasks.visual_servo import UR5eVisualServoEnv
+
+    episode = next((e for e in episodes if not e.success), episodes[0])
+    outcome = "success" if episode.success else f"failed, final error {episode.final_px_error:.1f} px"
+    return save_action_trace(path, np.stack(episode.actions), ibvs_actions(episode, ibvs_gain),
+                             np.array(episode.px_errors), UR5eVisualServoEnv.E_THRESH * WRIST_CAMERA_SIZE / 2,
+                             title=f"{name}, seed {episode.seed} ({outcome})")
+
+
 def controller_factory(name: str, checkpoint: Path | None = None, ibvs_gain: float = 10.0, trim: bool = False):
     """``env -> Policy`` for ``make_controller``, picklable, for Ray workers that build their own env."""
     return partial(_controller_on, name, checkpoint, ibvs_gain, trim)

@@ -36,15 +36,14 @@ import tyro  # noqa: E402
 
 from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_table, controller_factory,  # noqa: E402
                                  evaluate, evaluate_on_ray, final_error_comparison, final_error_table,
-                                 ibvs_actions, make_controller, markdown_table)
+                                 make_controller, markdown_table, save_action_picture)
 from pipeline.perception import MatcherName  # noqa: E402
 from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, SCALE_SOURCES  # noqa: E402
 from pipeline.distributed import with_ray_default  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
-from pipeline.rollout import Episode  # noqa: E402
-from pipeline.viz import pick_frames, save_action_trace, save_psi_plot, save_servo_strip  # noqa: E402
+from pipeline.viz import pick_frames, save_psi_plot, save_servo_strip  # noqa: E402
 from tasks import Variant  # noqa: E402
-from tasks.visual_servo import CONTROL_MODES, UNCALIBRATED_VARIANTS, UR5eVisualServoEnv  # noqa: E402
+from tasks.visual_servo import CONTROL_MODES, UNCALIBRATED_VARIANTS  # noqa: E402
 from tasks.ur5e import WRIST_CAMERA_SIZE  # noqa: E402
 
 
@@ -117,16 +116,6 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     elif args.reference not in labels:
         sys.exit(f"evaluate: --reference {args.reference!r} is none of the evaluated labels {labels}")
     return args, checkpoints, controllers
-
-
-def save_action_picture(path: Path, name: str, episodes: list[Episode], ibvs_gain: float) -> Path:
-    """``viz.save_action_trace`` of the first failed episode (else the first): the controller's
-    actions beside the IBVS law's on the same matcher states."""
-    episode = next((e for e in episodes if not e.success), episodes[0])
-    outcome = "success" if episode.success else f"failed, final error {episode.final_px_error:.1f} px"
-    return save_action_trace(path, np.stack(episode.actions), ibvs_actions(episode, ibvs_gain),
-                             np.array(episode.px_errors), UR5eVisualServoEnv.E_THRESH * WRIST_CAMERA_SIZE / 2,
-                             title=f"{name}, seed {episode.seed} ({outcome})")
 
 
 def main(argv=None) -> dict:

@@ -69,13 +69,7 @@ def test_factory_rejects_bad_arguments():
 
 
 def test_episode_trace_aligns_each_state_with_the_action_taken_on_it(single, tmp_path):
-    import sys
-    from pathlib import Path
-
-    from pipeline.evaluation import ibvs_actions
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    import evaluate
+    from pipeline.evaluation import ibvs_actions, save_action_picture
 
     ibvs = run_episode(single, proportional_policy(7.0, error_key="matcher"), 6)
     assert len(ibvs.states) == len(ibvs.actions) == len(ibvs.px_errors) == ibvs.length
@@ -84,5 +78,5 @@ def test_episode_trace_aligns_each_state_with_the_action_taken_on_it(single, tmp
     torch.manual_seed(0)
     wandering = run_episode(single, lambda obs: torch.rand(1, 2) * 2 - 1, 6, max_steps=8)
     assert np.abs(ibvs_actions(wandering, 7.0) - np.stack(wandering.actions)).max() > 0.1
-    picture = evaluate.save_action_picture(tmp_path / "actions.png", "random", [wandering, ibvs], 7.0)
+    picture = save_action_picture(tmp_path / "actions.png", "random", [wandering, ibvs], 7.0)
     assert picture.stat().st_size > 10_000  # the failed (first) episode drawn

@@ -15,6 +15,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
 import collect_demos
 
+from pipeline.evaluation import EVAL_SEED_OFFSET
 from pipeline.rl.sac import SACAgent, SACConfig
 from pipeline.rl.train import CHECKPOINT, CheckpointError, ResumeMismatchError, TrainConfig, train
 
@@ -43,8 +44,10 @@ def test_tiny_warm_start_run_writes_logs_plots_and_resumes(tmp_path, demos):
     first = train(tiny(out, demos, 1))
     assert first["online_episodes"] == 1 and "eval_success_rate" in first
     for name in ("return_vs_episodes.png", "alpha_loss_vs_episodes.png", "success_vs_episodes.png",
-                 "config.json", "final_eval.json", "agent.pt", CHECKPOINT):
+                 "config.json", "final_eval.json", "agent.pt", CHECKPOINT, "actions_final_eval.png"):
         assert (out / name).stat().st_size > 0, name
+    failed = json.loads((out / "final_eval.json").read_text())["eval_failed_seeds"]
+    assert failed == ([] if first["eval_success_rate"] == 1 else [EVAL_SEED_OFFSET])
     episode_rows = rows(out / "train_episodes.csv")
     assert len(episode_rows) == 1 and [int(r["online_episodes"]) for r in rows(out / "eval.csv")] == [0, 1]
     warmstart = json.loads((out / "final_eval.json").read_text())["warmstart"]

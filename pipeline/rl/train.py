@@ -13,7 +13,9 @@ The loop, top to bottom (``train``):
    (``utd_ratio`` critic updates each); training episode i uses seed ``TRAIN_SEED_OFFSET + i``;
 4. every ``eval_every`` online episodes (and before the first): deterministic evaluation on
    held-out seeds, a checkpoint, CSV logs and plots; at the end a final evaluation on
-   ``final_eval_episodes`` held-out episodes.
+   ``final_eval_episodes`` held-out episodes: ``final_eval.json`` (with the failed seeds) and
+   ``actions_final_eval.png`` (matcher-state agents; ``evaluation.save_action_picture``: the first
+   failure's actions beside the IBVS law's).
 
 Ctrl-C saves a checkpoint at the last finished episode; ``resume`` continues from there with the
 same episode count and seeds. The checkpoint is replaced atomically (a SIGKILL leaves the previous
@@ -34,7 +36,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from pipeline.evaluation import EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate
+from pipeline.evaluation import EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate, save_action_picture
 from pipeline.perception import MatcherName, matcher_settings
 from pipeline.perception.servo_state import scale_settings, state_layout
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
@@ -334,9 +336,12 @@ def train(cfg: TrainConfig) -> dict:
     result = dict(online_episodes=len(logs["episodes"]), env_steps=logs["env_steps"], interrupted=interrupted,
                   warmstart=logs["warmstart"], out=str(cfg.out))
     if not interrupted:
-        final, _ = evaluate(eval_env, agent_policy(agent), cfg.final_eval_episodes, EVAL_SEED_OFFSET,
-                            desc="final eval")
+        final, episodes = evaluate(eval_env, agent_policy(agent), cfg.final_eval_episodes, EVAL_SEED_OFFSET,
+                                   desc="final eval")
         result |= {f"eval_{k}": v for k, v in final.items()}
+        result["eval_failed_seeds"] = [e.seed for e in episodes if not e.success]
+        if episodes and episodes[0].actions:  # the matcher state's trace (the pixel env has no matcher)
+            save_action_picture(cfg.out / "actions_final_eval.png", "final eval", episodes)
         (cfg.out / "final_eval.json").write_text(json.dumps(result, indent=2))
     env.close()
     if eval_env is not env:
