@@ -7,10 +7,16 @@
 
 Scenes: writes results.json, table.md, examples.png and config.json into --out (see
 ``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
-{"methods": {NAME: {"match_rate": ..., "ms_per_match": ... (median), "ms_per_match_mean": ...}}}. Real pairs (``--pairs``, see
-``pipeline.perception.real_pairs``): writes results.json, success.png and config.json; prints the
-success AUC over IoU thresholds 0, 0.05, ..., 1, the centre-in-box rate and ms per match per
-method, last line {"methods": {NAME: {"auc": ..., "hit_rate": ..., "ms_per_match": ...}}}.
+{"methods": {NAME: {"match_rate": ..., "ms_per_match": ... (median), "ms_per_match_mean": ...}}, "host": ...}.
+Real pairs (``--pairs``, see ``pipeline.perception.real_pairs``): writes results.json, success.png
+and config.json; prints the success AUC over IoU thresholds 0, 0.05, ..., 1, the centre-in-box rate
+and ms per match per method, last line {"methods": {NAME: {"auc": ..., "hit_rate": ...,
+"ms_per_match": ...}}, "host": ...}.
+
+Times depend on what else the host runs (the same match took 17-28 ms within one hour here): each
+method also gets ``ms_vs_pixel_ncc``, its median over pixel NCC's in the same run, when pixel_ncc is
+among the methods, and ``host`` records the OpenMP wait policy, the threads and the 1-minute load
+average at the start and the end.
 """
 
 import os
@@ -106,6 +112,22 @@ def build_matcher(name: str, args, skipped: dict) -> TemplateMatcher | None:
         return None
 
 
+def host_record(config: dict) -> dict:
+    """What makes ms from two runs incomparable: OpenMP's wait policy, threads, and the 1-minute load
+    average when the run started and now (docs/design.md: the same match took 17-28 ms in one hour)."""
+    return dict(omp_wait_policy=config["omp_wait_policy"], threads=config["threads"],
+                load_1min_start=config["load_1min"], load_1min_end=round(os.getloadavg()[0], 2))
+
+
+def with_ratio_to_pixel_ncc(methods: dict) -> dict:
+    """Adds ``ms_vs_pixel_ncc`` (median ms over pixel NCC's in the same run) where pixel NCC ran: the
+    speed figure that survives a shared host."""
+    base = methods.get("pixel_ncc", {}).get("ms_per_match", 0)
+    if base <= 0:  # not run, or under 0.005 ms (rounded)
+        return methods
+    return {n: m | {"ms_vs_pixel_ncc": round(m["ms_per_match"] / base, 2)} for n, m in methods.items()}
+
+
 def main_pairs(args, config: dict) -> None:
     """The real-pair benchmark (``--pairs``)."""
     pairs = load_pairs(args.pairs)
@@ -121,7 +143,7 @@ def main_pairs(args, config: dict) -> None:
     write_json(args.out / "results.json", dict(config=config, n_pairs=len(pairs), skipped=skipped, methods={
         n: {k: v for k, v in r.items() if k != "iou"} | {"iou": r["iou"].round(4).tolist()} for n, r in results.items()}))
     success_plot({n: r["success_curve"] for n, r in results.items()}, args.out / "success.png", len(pairs))
-    print(json.dumps({"methods": methods}))
+    print(json.dumps({"methods": with_ratio_to_pixel_ncc(methods), "host": host_record(config)}))
 
 
 def main() -> None:
@@ -132,7 +154,7 @@ def main() -> None:
     config = dict(asdict(args), out=str(args.out), frames=str(args.frames), pairs=str(args.pairs),
                   python=platform.python_version(), torch=torch.__version__, opencv=cv2.__version__,
                   omp_wait_policy=os.environ["OMP_WAIT_POLICY"], cpu_count=os.cpu_count(),
-                  started=time.strftime("%Y-%m-%d %H:%M:%S"))
+                  started=time.strftime("%Y-%m-%d %H:%M:%S"), load_1min=round(os.getloadavg()[0], 2))
     write_json(args.out / "config.json", config)
     if args.pairs is not None:
         return main_pairs(args, config)
@@ -160,9 +182,9 @@ def main() -> None:
     print(table)
     cnn_first = sorted(predictions, key=lambda n: not n.startswith(DEEP_PREFIXES))
     example_grid(frames, {n: predictions[n] for n in cnn_first}, args.out / "examples.png", args.examples)
-    print(json.dumps({"methods": {n: {"match_rate": round(s["match_rate"], 4), "ms_per_match": round(s["ms_per_match"], 2),
-                                      "ms_per_match_mean": round(s["ms_per_match_mean"], 2)}
-                                  for n, s in summaries.items()}}))
+    methods = {n: {"match_rate": round(s["match_rate"], 4), "ms_per_match": round(s["ms_per_match"], 2),
+                   "ms_per_match_mean": round(s["ms_per_match_mean"], 2)} for n, s in summaries.items()}
+    print(json.dumps({"methods": with_ratio_to_pixel_ncc(methods), "host": host_record(config)}))
 
 
 if __name__ == "__main__":

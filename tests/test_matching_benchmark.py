@@ -111,3 +111,27 @@ def test_iou_and_success_auc():
     # IoU 1 beats every threshold below 1 (20 of 21), IoU 1/3 those up to 0.3 (7 of 21), lost none
     assert result["auc"] == pytest.approx((20 + 7) / 21 / 3)
     assert result["hit_rate"] == pytest.approx(1 / 3)  # boxes are half-open: x = 30 lies outside [10, 30)
+
+
+def test_the_benchmark_s_last_line_carries_the_host_and_the_ratio_to_pixel_ncc(tmp_path):
+    """Times from a shared host are only comparable within a run: the JSON line says how loaded the
+    host was and gives each method's median over pixel NCC's."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pairs = tmp_path / "pairs"
+    pairs.mkdir()
+    for number in (1, 2):
+        write_pair(pairs, number, [(1, 1), (2, 2)], [(10, 8, 16, 12), (14, 10, 16, 12)])
+    script = Path(__file__).resolve().parents[1] / "scripts" / "benchmark_matching.py"
+    done = subprocess.run([sys.executable, str(script), "--pairs", str(pairs), "--methods", "pixel_ncc", "orb",
+                           "--threads", "1", "--out", str(tmp_path / "out")], capture_output=True, text=True,
+                          check=True)
+    last = json.loads(done.stdout.strip().splitlines()[-1])
+    assert set(last["host"]) == {"omp_wait_policy", "threads", "load_1min_start", "load_1min_end"}
+    assert last["host"]["omp_wait_policy"] == "PASSIVE" and last["host"]["threads"] == 1
+    assert last["methods"]["pixel_ncc"]["ms_vs_pixel_ncc"] == 1.0
+    ratio = last["methods"]["orb"]["ms_per_match"] / last["methods"]["pixel_ncc"]["ms_per_match"]
+    assert last["methods"]["orb"]["ms_vs_pixel_ncc"] == pytest.approx(ratio, abs=0.01)
