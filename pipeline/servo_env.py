@@ -45,7 +45,8 @@ def default_matcher(variant: str = "default", control_mode: str | None = None) -
 def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_envs: int = 1,
                    sim_backend: str = "physx_cpu", num_distractors: int = 4, reward_source: str = "true",
                    obs_mode: str = "rgb", matcher_device: str | None = None, observation: str = "matcher",
-                   image_size: int = 64, history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE, **task_kwargs):
+                   image_size: int = 64, history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE,
+                   relocalise: int = 0, **task_kwargs):
     """The servo task with the matcher state, or with pixels (see the module docstring).
 
     Args:
@@ -61,11 +62,13 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
         image_size: side of the downsampled images with ``observation="pixels"``.
         history: past per-step states stacked into ``obs["state"]`` (``ServoStateWrapper``; 0: s(t) alone).
         scale_source: where the 3-axis state's e_s comes from (``servo_state.SCALE_SOURCES``).
+        relocalise: places the goal registration checks when the match registers weakly
+            (``ServoStateWrapper``; 0: off).
     """
     if observation not in OBSERVATIONS:
         raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
-    if observation == "pixels" and reward_source != "true":
-        raise ValueError("observation='pixels' runs no matcher, so reward_source must be 'true'")
+    if observation == "pixels" and (reward_source != "true" or relocalise):
+        raise ValueError("observation='pixels' runs no matcher, so reward_source must be 'true' and relocalise 0")
     if variant not in CONTROL_MODES:
         raise ValueError(f"unknown variant {variant!r}; choose from {tuple(CONTROL_MODES)}")
     if num_envs < 1:
@@ -75,7 +78,7 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
     matcher = matcher or default_matcher(variant, task_kwargs.get("control_mode"))
     kwargs = dict(matcher=matcher, variant=variant, num_distractors=num_distractors, reward_source=reward_source,
                   obs_mode=obs_mode, observation=observation, image_size=image_size, history=history,
-                  scale_source=scale_source, **task_kwargs)
+                  scale_source=scale_source, relocalise=relocalise, **task_kwargs)
     if sim_backend == "physx_cpu" and num_envs > 1:
         return CPUProcessVectorEnv(num_envs, **kwargs)
     device = matcher_device or ("cuda" if sim_backend == "physx_cuda" else None)
@@ -83,7 +86,8 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
 
 
 def _wrapped_task(matcher: str, reward_source: str, matcher_device: str | None = None, observation: str = "matcher",
-                  image_size: int = 64, history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE, **task_kwargs):
+                  image_size: int = 64, history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE,
+                  relocalise: int = 0, **task_kwargs):
     from pipeline.perception import make_matcher
 
     env = gym.make(tasks.ENV_ID, **task_kwargs)
@@ -91,7 +95,7 @@ def _wrapped_task(matcher: str, reward_source: str, matcher_device: str | None =
         return PixelStateWrapper(env, image_size)
     deep = {"device": matcher_device} if matcher_device and matcher.startswith(("cnn_", "hncc_")) else {}
     return ServoStateWrapper(env, matcher=make_matcher(matcher, **deep), reward_source=reward_source, history=history,
-                             scale_source=scale_source)
+                             scale_source=scale_source, relocalise=relocalise)
 
 
 class _UnbatchedServoEnv(CPUGymWrapper):

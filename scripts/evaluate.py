@@ -67,6 +67,9 @@ class EvalArgs:
     scale_source: Literal[SCALE_SOURCES] = DEFAULT_SCALE_SOURCE
     """Where the 3-axis state's scale error comes from: the goal-image registration or the matcher's
     own scale estimate (must match the checkpoint's training)."""
+    relocalise: int = 0
+    """3-axis variants with the goal registration: where the match registers weakly on the goal
+    image, check the matcher's best K places too and take the best-registered one (0: off)."""
     by_psi: bool = False
     """Also bin the episodes by the camera mount's |psi| (variants uncalibrated and hard)."""
     num_envs: int = 1
@@ -124,7 +127,7 @@ def main(argv=None) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
     make_env = partial(make_servo_env, args.matcher, variant=args.variant, history=args.history,
-                       scale_source=args.scale_source)
+                       scale_source=args.scale_source, relocalise=args.relocalise)
     if args.ray is not None:
         from pipeline.distributed import connect
 

@@ -107,6 +107,20 @@ def test_demos_of_a_three_axis_variant_record_their_scale_source_and_old_ones_ar
         check_demo_settings(tmp_path, variant="realistic", history=0, scale_source="goal_registration")
 
 
+def test_demos_recorded_without_relocalisation_are_refused_by_an_agent_that_relocalises(tmp_path):
+    import json
+
+    from pipeline.data.collect import CollectConfig
+    from pipeline.rl.demos import check_demo_settings
+
+    assert CollectConfig(variant="realistic", relocalise=8).data_settings()["relocalise"] == 8
+    settings = dict(variant="realistic", history=0, scale_source="goal_registration")  # a log from before the option
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=settings)]))
+    check_demo_settings(tmp_path, variant="realistic", relocalise=0)
+    with pytest.raises(ValueError, match="relocalise 0 .demos. vs 8 .agent.*--relocalise"):
+        check_demo_settings(tmp_path, variant="realistic", relocalise=8)
+
+
 def test_a_realistic_run_trained_on_the_matcher_scale_is_not_resumed(tmp_path):
     from pipeline.rl.train import ResumeMismatchError, TrainConfig, _resume_changes, run_settings
 
@@ -147,3 +161,26 @@ def test_demos_and_runs_record_the_hncc_settings_and_demos_from_an_older_hncc_ar
     assert not run.exists()
     (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old | hncc)]))
     check_demo_settings(tmp_path, **agent)
+
+
+def test_relocalisation_finds_the_target_that_the_template_alone_misses():
+    """Held-out realistic episode 1,000,007: on the first frame the hncc matcher picks another object
+    165 px away (the small, dark, partly covered target is its 4th place). The goal registration
+    scores the target's place 0.90 and the match not at all, so relocalisation moves the match onto
+    the target; on a clear frame (1,000,001) it leaves the match alone. Off, nothing changes."""
+    from pipeline.servo_env import make_servo_env
+
+    env = make_servo_env("hncc_mobilenet_v2", variant="realistic", relocalise=8)
+    try:
+        def first_match_error(seed: int) -> float:
+            obs, _ = env.reset(seed=seed)
+            return float(torch.linalg.norm(obs["matched_px"][0] - obs["extra"]["target_pixel"][0]))
+
+        assert first_match_error(1_000_007) < 8 and env.relocalised == 1
+        assert first_match_error(1_000_001) < 8 and env.relocalised == 1
+        env.relocalise = 0
+        assert first_match_error(1_000_007) > 100
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="scale_source='goal_registration'"):
+        make_servo_env("hncc_mobilenet_v2", variant="default", relocalise=8)

@@ -49,6 +49,9 @@ class CollectConfig:
     """Steps at each episode's start in which the expert probes instead of servoing: it applies
     (and records) ``PROBE_ACTION``, without noise, so a policy that sees a history can tell the
     camera mount from the image motion before the first servo step (uncalibrated variants; 0: none)."""
+    relocalise: int = 0
+    """Where the match registers weakly on the goal image, the matcher's best K places are registered
+    too and the best one is the match (``ServoStateWrapper``; 3-axis variants; 0: off)."""
 
     @property
     def num_axes(self) -> int:
@@ -111,7 +114,7 @@ def make_dart_expert(env, noise: float, probe_steps: int = 0) -> DartExpert:
 def make_demo_env(config: CollectConfig, num_envs: int = 1):
     return make_servo_env(config.matcher, variant=config.variant, num_envs=num_envs,
                           num_distractors=config.num_distractors, control_mode=config.control_mode,
-                          history=config.history)
+                          history=config.history, relocalise=config.relocalise)
 
 
 def _keep_frame(policy: DartExpert):

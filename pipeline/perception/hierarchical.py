@@ -245,18 +245,28 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         sigma = _refined_scale(peaks[..., 2], best, log_scale).exp()
         return torch.cat([peaks[index, best], sigma[:, None]], -1)
 
-    def _ambiguous_places(self, fused: list[torch.Tensor], stride: int,
-                          prepared: PreparedTemplates) -> list[torch.Tensor | None]:
-        """Per image, the best ``candidates`` distinct places (K, 2) x, y in the caller's px if its
-        runner-up peak is ambiguous (``Verification.ambiguity``), else None."""
-        verification = self.verification
+    @torch.inference_mode()
+    def candidate_places(self, images, templates, count: int) -> list[torch.Tensor]:
+        """Per image, up to ``count`` distinct places of the first grid, best first: (K, 3) x, y in px and
+        the fused score (local maxima of every scale, at least ``Verification.separation_px`` apart).
+        For a caller with other evidence of where the target is (``ServoStateWrapper``'s relocalisation)."""
+        images, prepared = self.checked_inputs(images, templates)
+        fused, stride = self.fused_maps(images, prepared)
+        separation = (self.verification or Verification()).separation_px
+        return [torch.tensor(kept, device=images.device) for kept in self._places(fused, stride, prepared, count,
+                                                                                  separation)]
+
+    def _places(self, fused: list[torch.Tensor], stride: int, prepared: PreparedTemplates, count: int,
+                separation_px: float) -> list[list[tuple[float, float, float]]]:
+        """Per image, up to ``count`` places (x, y in the caller's px, fused score), best first, each a
+        local maximum of some scale's fused map and at least ``separation_px`` from the others."""
         per_scale = []
         for scores, (h, w) in zip(fused, prepared.sizes):
             # local maxima of every scale: 2 x 2 cell maxima that top their 3 x 3 neighbours (a 5 x 5
             # max-pool on the full grid costs 4x more)
             pooled, cells = F.max_pool2d(scores[:, None], 2, 2, ceil_mode=True, return_indices=True)
             local = torch.where(pooled == F.max_pool2d(pooled, 3, 1, 1), pooled, -math.inf).flatten(1)
-            top = local.topk(min(2 * verification.candidates, local.shape[1]), dim=1)
+            top = local.topk(min(2 * count, local.shape[1]), dim=1)
             cell = cells.flatten(1).gather(1, top.indices)  # flat index on the fine grid
             width = scores.shape[-1]
             per_scale.append(torch.stack([*_centre_px(cell // width, cell % width, stride, (h, w), prepared.enlarge),
@@ -267,12 +277,22 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         for peaks in found.tolist():  # greedy: best first, each new place >= separation_px from the kept ones
             kept = peaks[:1]
             for x, y, score in peaks[1:]:
-                if len(kept) == verification.candidates or not math.isfinite(score):
+                if len(kept) == count or not math.isfinite(score):
                     break
-                if all(math.hypot(x - kx, y - ky) >= verification.separation_px for kx, ky, _ in kept):
+                if all(math.hypot(x - kx, y - ky) >= separation_px for kx, ky, _ in kept):
                     kept.append((x, y, score))
+            places.append(kept)
+        return places
+
+    def _ambiguous_places(self, fused: list[torch.Tensor], stride: int,
+                          prepared: PreparedTemplates) -> list[torch.Tensor | None]:
+        """Per image, the best ``candidates`` distinct places (K, 2) x, y in the caller's px if its
+        runner-up peak is ambiguous (``Verification.ambiguity``), else None."""
+        verification = self.verification
+        places = []
+        for kept in self._places(fused, stride, prepared, verification.candidates, verification.separation_px):
             ambiguous = len(kept) > 1 and kept[0][2] > 0 and kept[1][2] > verification.ambiguity * kept[0][2]
-            places.append(torch.tensor([k[:2] for k in kept], device=found.device) if ambiguous else None)
+            places.append(torch.tensor([k[:2] for k in kept], device=fused[0].device) if ambiguous else None)
         return places
 
     def _verified(self, image: torch.Tensor, places: torch.Tensor, prepared: PreparedTemplates) -> torch.Tensor:

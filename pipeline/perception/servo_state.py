@@ -25,6 +25,12 @@ sigma comes from is ``scale_source``: ``"goal_registration"`` (the default) regi
 on the goal image about the matched centres (``goal_registration.GoalRegistration``: then sigma* = 1,
 and e_s is the matcher's where the registration cannot be made, the target near the image border);
 ``"matcher"`` takes the matcher's own scale estimate. The 2-axis state is unchanged.
+**Relocalisation** (``relocalise=K``, goal registration only; default 0: off): where the registration
+about the match scores below ``RELOCALISE_BELOW`` (or cannot be made), the matcher's best K places
+(``candidate_places``) are registered too, and the best one replaces the match if it scores at least
+``RELOCALISE_BELOW`` and ``RELOCALISE_MARGIN`` above the match. The target sits in a rigid scene that
+the goal image shows around it, so a 193 px window tells it from a look-alike that the 32 px template
+cannot (docs/design.md, "Relocalisation").
 
 **History** (``history=k``, default 0): ``obs["state"]`` stacks the last k+1 per-step states, oldest
 first, s(t-k), ..., s(t-1), s(t) (so the current one, with a(t-1) last, stays at the end); right after
@@ -36,6 +42,8 @@ how an action moves the image when the camera mount is unknown (variant ``uncali
 ``"matcher"`` recomputes Eq. 4 from the matcher's error (-1 while ||e|| >= E_THRESH, else 0), as
 the paper literally states, keeping the task's rule that a failed episode's return is FAIL_RETURN.
 """
+
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -51,6 +59,10 @@ REWARD_SOURCES = ("true", "matcher")
 SCALE_SOURCES = ("goal_registration", "matcher")
 """Where e_s's sigma comes from (3-axis actions): the goal-image registration or the matcher's estimate."""
 DEFAULT_SCALE_SOURCE = "goal_registration"
+RELOCALISE_BELOW = 0.6
+"""Registration NCC below which the match is checked against other places, and that a place must reach."""
+RELOCALISE_MARGIN = 0.1
+"""How much better than the match's (NaN: -inf) a place's registration must score to replace it."""
 
 
 def scale_settings(action_dim: int) -> dict:
@@ -86,7 +98,7 @@ class ServoStateWrapper(gym.Wrapper):
     """Adds the matcher-based policy state to the (batched, torch) ``UR5eVisualServo-v1`` obs."""
 
     def __init__(self, env: gym.Env, matcher: TemplateMatcher | str = DEFAULT_MATCHER, reward_source: str = "true",
-                 history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE):
+                 history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE, relocalise: int = 0):
         super().__init__(env)
         if reward_source not in REWARD_SOURCES:
             raise ValueError(f"reward_source must be one of {REWARD_SOURCES}, got {reward_source!r}")
@@ -122,6 +134,13 @@ class ServoStateWrapper(gym.Wrapper):
         self.desired_log_scale = torch.zeros(self.num_envs, device=self.device)
         """log sigma* (the matched scale on the goal image), per env; used with a 3-axis action."""
         self.registration = GoalRegistration() if self.with_scale and scale_source == "goal_registration" else None
+        if relocalise < 0 or (relocalise and (self.registration is None or not hasattr(self.matcher, "candidate_places"))):
+            raise ValueError(f"relocalise={relocalise}: checking K >= 1 places needs a 3-axis action with "
+                             f"scale_source='goal_registration' and a matcher with candidate_places "
+                             f"(hncc_mobilenet_v2); 0 turns it off")
+        self.relocalise = relocalise
+        self.relocalised = 0
+        """Matches replaced by a better-registered place since the wrapper was made."""
         self._goals = None
         self._log_scale_error = torch.zeros(self.num_envs, device=self.device)
         self._error = torch.zeros(self.num_envs, 2, device=self.device)
@@ -165,7 +184,15 @@ class ServoStateWrapper(gym.Wrapper):
     def _with_state(self, obs: dict, reset: torch.Tensor | None = None) -> dict:
         """Adds ``state`` and ``matched_px``; ``reset`` (num_envs,) bool marks envs just reset, whose
         history restarts from copies of s(0) (None: a step)."""
-        match = self._match(obs["sensor_data"]["wrist"]["rgb"])
+        wrist = obs["sensor_data"]["wrist"]["rgb"]
+        match = self._match(wrist)
+        registered = None
+        if self.registration is not None:
+            registered, registration_score = self.registration.log_scale(wrist, self._goals, match[:, :2],
+                                                                         self.desired_feature)
+            if self.relocalise:
+                match, registered = self._relocalised(wrist, match, registered, registration_score)
+            registered = registered.to(self.device)
         error = (match[:, :2] - self.desired_feature) / HALF_IMAGE_PX
         found = torch.isfinite(error).all(-1)
         self._error = torch.where(found[:, None], error, self._error)
@@ -173,10 +200,7 @@ class ServoStateWrapper(gym.Wrapper):
         parts = [self._error, score[:, None]]
         if self.with_scale:
             log_scale_error = match[:, 3].log() - self.desired_log_scale
-            if self.registration is not None:
-                registered, _ = self.registration.log_scale(obs["sensor_data"]["wrist"]["rgb"], self._goals,
-                                                            match[:, :2], self.desired_feature)
-                registered = registered.to(self.device)
+            if registered is not None:
                 log_scale_error = torch.where(torch.isfinite(registered), registered, log_scale_error)
             self._log_scale_error = torch.where(found, log_scale_error, self._log_scale_error)
             parts.append(self._log_scale_error[:, None])
@@ -190,6 +214,29 @@ class ServoStateWrapper(gym.Wrapper):
         obs["state"] = state
         obs["matched_px"] = match[:, :2]
         return obs
+
+    def _relocalised(self, images: torch.Tensor, match: torch.Tensor, registered: torch.Tensor,
+                     score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``match`` (num_envs, 4) and its registered log sigma (num_envs,), with each weakly registered
+        env's match replaced by a better-registered one of the matcher's places (module docstring)."""
+        weak = (~(score >= RELOCALISE_BELOW)).nonzero().flatten().tolist()  # NaN is weak
+        if not weak:
+            return match, registered
+        match, registered = match.clone(), registered.clone()
+        places = self.matcher.candidate_places(images, self._templates, self.relocalise)
+        for k in weak:
+            centres = places[k][:, :2].cpu()
+            count = len(centres)
+            log_sigma, scores = self.registration.log_scale(images[k:k + 1].expand(count, -1, -1, -1),
+                                                            [self._goals[k]] * count, centres,
+                                                            self.desired_feature[k:k + 1].expand(count, 2))
+            best = int(torch.nan_to_num(scores, nan=-math.inf).argmax())
+            current = float(score[k]) if torch.isfinite(score[k]) else -math.inf
+            if scores[best] >= RELOCALISE_BELOW and scores[best] > current + RELOCALISE_MARGIN:
+                match[k, :3] = places[k][best].to(match)
+                registered[k] = log_sigma[best]
+                self.relocalised += 1
+        return match, registered
 
     def _matcher_reward(self, fail: torch.Tensor) -> torch.Tensor:
         """Eq. 4 on the matcher's error; a failing step brings the episode's return to FAIL_RETURN."""

@@ -30,10 +30,10 @@ from pipeline.rl.buffer import ReplayBuffer
 from pipeline.rl.train import DemoSettingsError
 
 RECORDED_DEFAULTS = dict(variant="default", history=0, scale_source="matcher", hncc_taps="0,4.conv.0,7.conv.0",
-                         hncc_verification="none")
+                         hncc_verification="none", relocalise=0)
 """What a dataset whose run log predates a setting was recorded with (``hncc_taps``: those of
 ``hncc_mobilenet_v2`` until its first tap became block 1; ``hncc_verification``: none until
-ambiguous peaks were verified)."""
+ambiguous peaks were verified; ``relocalise``: off until it existed)."""
 AT_LEAST = ("history",)
 """Settings whose recorded value may exceed the agent's (``demo_buffer(history=k)`` keeps the last k + 1 steps)."""
 
@@ -76,7 +76,7 @@ def check_demo_settings(root: str | Path, **expected) -> None:
     if wrong:
         raise DemoSettingsError(f"the demos at {root} were recorded with other settings than this agent's: "
                          + ", ".join(f"{k} {old!r} (demos) vs {new!r} (agent)" for k, (old, new) in wrong.items())
-                         + "; record demos with the same --variant and at least this --history (collect_demos.py"
+                         + "; record demos with the same --variant and --relocalise and at least this --history (collect_demos.py"
                          + ("; demos of a 3-axis variant recorded before the goal-image scale error must be "
                             "recorded again" if "scale_source" in wrong else "")
                          + ("; demos recorded with another hncc matcher (its taps or its verification of "

@@ -158,6 +158,10 @@ class TrainConfig:
     history: int = 0
     """Past per-step states stacked into the policy state (``ServoStateWrapper``); demos must have
     been recorded with the same (collect_demos.py --history)."""
+    relocalise: int = 0
+    """Where the match registers weakly on the goal image, register the matcher's best K places too
+    and take the best one (``ServoStateWrapper``; 3-axis variants; demos must have been recorded with
+    the same; 0: off)."""
     num_distractors: int = 4
     """Distractor objects per scene."""
     num_envs: int = 1
@@ -261,7 +265,7 @@ def train(cfg: TrainConfig) -> dict:
         raise ValueError("the warm start sets these SAC options itself: " + "; ".join(shadowed))
     if cfg.bc_warmstart:  # refuse demos of other settings before anything is built or written
         from pipeline.rl.demos import check_demo_settings  # imports lerobot: only when needed
-        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history,
+        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history, relocalise=cfg.relocalise,
                             **scale_settings(variant_action_dim(cfg.variant)), **matcher_settings(cfg.matcher))
     checkpoint = cfg.out / CHECKPOINT
     state = load_checkpoint(checkpoint) if checkpoint.exists() else None
@@ -270,7 +274,8 @@ def train(cfg: TrainConfig) -> dict:
     horizon = {} if cfg.max_episode_steps is None else {"max_episode_steps": cfg.max_episode_steps}
     pixels = cfg.agent == "pixels"
     env_kwargs = dict(variant=cfg.variant, num_distractors=cfg.num_distractors, history=cfg.history,
-                      image_size=cfg.pixels.image_size, observation="pixels" if pixels else "matcher", **horizon)
+                      image_size=cfg.pixels.image_size, observation="pixels" if pixels else "matcher",
+                      relocalise=cfg.relocalise, **horizon)
     env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
     eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
     sac_cfg = sac_config_for_env(cfg.sac, env, cfg.history, seed=cfg.seed,
