@@ -46,7 +46,7 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
                    sim_backend: str = "physx_cpu", num_distractors: int = 4, reward_source: str = "true",
                    obs_mode: str = "rgb", matcher_device: str | None = None, observation: str = "matcher",
                    image_size: int = 64, history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE,
-                   relocalise: int = 0, **task_kwargs):
+                   relocalise: int | None = None, **task_kwargs):
     """The servo task with the matcher state, or with pixels (see the module docstring).
 
     Args:
@@ -63,12 +63,13 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
         history: past per-step states stacked into ``obs["state"]`` (``ServoStateWrapper``; 0: s(t) alone).
         scale_source: where the 3-axis state's e_s comes from (``servo_state.SCALE_SOURCES``).
         relocalise: places the goal registration checks when the match registers weakly
-            (``ServoStateWrapper``; 0: off).
+            (``ServoStateWrapper``; None: ``servo_state.default_relocalise``, 0: off).
     """
     if observation not in OBSERVATIONS:
         raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
     if observation == "pixels" and (reward_source != "true" or relocalise):
-        raise ValueError("observation='pixels' runs no matcher, so reward_source must be 'true' and relocalise 0")
+        raise ValueError("observation='pixels' runs no matcher, so reward_source must be 'true' and relocalise "
+                         "unset or 0")
     if variant not in CONTROL_MODES:
         raise ValueError(f"unknown variant {variant!r}; choose from {tuple(CONTROL_MODES)}")
     if num_envs < 1:
@@ -87,7 +88,7 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
 
 def _wrapped_task(matcher: str, reward_source: str, matcher_device: str | None = None, observation: str = "matcher",
                   image_size: int = 64, history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE,
-                  relocalise: int = 0, **task_kwargs):
+                  relocalise: int | None = None, **task_kwargs):
     from pipeline.perception import make_matcher
 
     env = gym.make(tasks.ENV_ID, **task_kwargs)

@@ -67,9 +67,10 @@ class EvalArgs:
     scale_source: Literal[SCALE_SOURCES] = DEFAULT_SCALE_SOURCE
     """Where the 3-axis state's scale error comes from: the goal-image registration or the matcher's
     own scale estimate (must match the checkpoint's training)."""
-    relocalise: int = 0
+    relocalise: int | None = None
     """3-axis variants with the goal registration: where the match registers weakly on the goal
-    image, check the matcher's best K places too and take the best-registered one (0: off)."""
+    image, check the matcher's best K places too and take the best-registered one (None: 8 there;
+    0: off)."""
     by_psi: bool = False
     """Also bin the episodes by the camera mount's |psi| (variants uncalibrated and hard)."""
     num_envs: int = 1

@@ -111,9 +111,12 @@ def test_demos_recorded_without_relocalisation_are_refused_by_an_agent_that_relo
     import json
 
     from pipeline.data.collect import CollectConfig
+    from pipeline.perception.servo_state import scale_settings
     from pipeline.rl.demos import check_demo_settings
 
-    assert CollectConfig(variant="realistic", relocalise=8).data_settings()["relocalise"] == 8
+    assert CollectConfig(variant="realistic").data_settings()["relocalise"] == 8  # the 3-axis default
+    assert CollectConfig(variant="realistic", relocalise=0).data_settings()["relocalise"] == 0
+    assert "relocalise" not in scale_settings(2)
     settings = dict(variant="realistic", history=0, scale_source="goal_registration")  # a log from before the option
     (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=settings)]))
     check_demo_settings(tmp_path, variant="realistic", relocalise=0)
@@ -170,8 +173,9 @@ def test_relocalisation_finds_the_target_that_the_template_alone_misses():
     the target; on a clear frame (1,000,001) it leaves the match alone. Off, nothing changes."""
     from pipeline.servo_env import make_servo_env
 
-    env = make_servo_env("hncc_mobilenet_v2", variant="realistic", relocalise=8)
+    env = make_servo_env("hncc_mobilenet_v2", variant="realistic")  # on by default where it applies
     try:
+        assert env.relocalise == 8
         def first_match_error(seed: int) -> float:
             obs, _ = env.reset(seed=seed)
             return float(torch.linalg.norm(obs["matched_px"][0] - obs["extra"]["target_pixel"][0]))

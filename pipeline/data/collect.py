@@ -49,9 +49,10 @@ class CollectConfig:
     """Steps at each episode's start in which the expert probes instead of servoing: it applies
     (and records) ``PROBE_ACTION``, without noise, so a policy that sees a history can tell the
     camera mount from the image motion before the first servo step (uncalibrated variants; 0: none)."""
-    relocalise: int = 0
+    relocalise: int | None = None
     """Where the match registers weakly on the goal image, the matcher's best K places are registered
-    too and the best one is the match (``ServoStateWrapper``; 3-axis variants; 0: off)."""
+    too and the best one is the match (``ServoStateWrapper``; None: 8 on 3-axis variants, whose e_s
+    comes from the goal registration; 0: off)."""
 
     @property
     def num_axes(self) -> int:
@@ -62,7 +63,7 @@ class CollectConfig:
         """The settings that define what a recorded frame means (all of them): a resumed collection
         must use the dataset's (``DemoWriter(settings=...)``)."""
         matcher = self.matcher or default_matcher(self.variant, self.control_mode)
-        return asdict(self) | scale_settings(self.num_axes) | matcher_settings(matcher) | dict(
+        return asdict(self) | scale_settings(self.num_axes, self.relocalise) | matcher_settings(matcher) | dict(
             matcher=matcher, control_mode=self.control_mode or CONTROL_MODES[self.variant])
 
 

@@ -25,7 +25,8 @@ sigma comes from is ``scale_source``: ``"goal_registration"`` (the default) regi
 on the goal image about the matched centres (``goal_registration.GoalRegistration``: then sigma* = 1,
 and e_s is the matcher's where the registration cannot be made, the target near the image border);
 ``"matcher"`` takes the matcher's own scale estimate. The 2-axis state is unchanged.
-**Relocalisation** (``relocalise=K``, goal registration only; default 0: off): where the registration
+**Relocalisation** (``relocalise=K``, goal registration only; default ``RELOCALISE_PLACES`` there,
+0 = off): where the registration
 about the match scores below ``RELOCALISE_BELOW`` (or cannot be made), the matcher's best K places
 (``candidate_places``) are registered too, and the best one replaces the match if it scores at least
 ``RELOCALISE_BELOW`` and ``RELOCALISE_MARGIN`` above the match. The target sits in a rigid scene that
@@ -59,16 +60,28 @@ REWARD_SOURCES = ("true", "matcher")
 SCALE_SOURCES = ("goal_registration", "matcher")
 """Where e_s's sigma comes from (3-axis actions): the goal-image registration or the matcher's estimate."""
 DEFAULT_SCALE_SOURCE = "goal_registration"
+RELOCALISE_PLACES = 8
+"""Places relocalisation checks by default (3-axis states with the goal registration)."""
 RELOCALISE_BELOW = 0.6
 """Registration NCC below which the match is checked against other places, and that a place must reach."""
 RELOCALISE_MARGIN = 0.1
 """How much better than the match's (NaN: -inf) a place's registration must score to replace it."""
 
 
-def scale_settings(action_dim: int) -> dict:
+def default_relocalise(action_dim: int, scale_source: str = DEFAULT_SCALE_SOURCE) -> int:
+    """Places checked by relocalisation unless told otherwise: ``RELOCALISE_PLACES`` for 3-axis
+    states whose e_s comes from the goal registration, else 0 (off; it needs the registration)."""
+    return RELOCALISE_PLACES if action_dim == SCALE_ACTION_DIM and scale_source == "goal_registration" else 0
+
+
+def scale_settings(action_dim: int, relocalise: int | None = None) -> dict:
     """What a recorded or trained state of an ``action_dim``-axis action depends on besides the
-    matcher: ``{"scale_source": DEFAULT_SCALE_SOURCE}`` for 3-axis states, ``{}`` for 2-axis ones (no e_s)."""
-    return {"scale_source": DEFAULT_SCALE_SOURCE} if action_dim == SCALE_ACTION_DIM else {}
+    matcher: for 3-axis states ``scale_source`` (``DEFAULT_SCALE_SOURCE``) and ``relocalise`` (None:
+    ``default_relocalise``); ``{}`` for 2-axis ones (no e_s, no registration)."""
+    if action_dim != SCALE_ACTION_DIM:
+        return {}
+    return {"scale_source": DEFAULT_SCALE_SOURCE,
+            "relocalise": default_relocalise(action_dim) if relocalise is None else relocalise}
 
 
 def state_layout(action_dim: int, history: int = 0) -> tuple[tuple[int, ...], tuple[int, ...]]:
@@ -98,7 +111,7 @@ class ServoStateWrapper(gym.Wrapper):
     """Adds the matcher-based policy state to the (batched, torch) ``UR5eVisualServo-v1`` obs."""
 
     def __init__(self, env: gym.Env, matcher: TemplateMatcher | str = DEFAULT_MATCHER, reward_source: str = "true",
-                 history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE, relocalise: int = 0):
+                 history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE, relocalise: int | None = None):
         super().__init__(env)
         if reward_source not in REWARD_SOURCES:
             raise ValueError(f"reward_source must be one of {REWARD_SOURCES}, got {reward_source!r}")
@@ -134,6 +147,8 @@ class ServoStateWrapper(gym.Wrapper):
         self.desired_log_scale = torch.zeros(self.num_envs, device=self.device)
         """log sigma* (the matched scale on the goal image), per env; used with a 3-axis action."""
         self.registration = GoalRegistration() if self.with_scale and scale_source == "goal_registration" else None
+        if relocalise is None:
+            relocalise = default_relocalise(self.action_dim, scale_source)
         if relocalise < 0 or (relocalise and (self.registration is None or not hasattr(self.matcher, "candidate_places"))):
             raise ValueError(f"relocalise={relocalise}: checking K >= 1 places needs a 3-axis action with "
                              f"scale_source='goal_registration' and a matcher with candidate_places "

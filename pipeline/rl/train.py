@@ -158,10 +158,10 @@ class TrainConfig:
     history: int = 0
     """Past per-step states stacked into the policy state (``ServoStateWrapper``); demos must have
     been recorded with the same (collect_demos.py --history)."""
-    relocalise: int = 0
+    relocalise: int | None = None
     """Where the match registers weakly on the goal image, register the matcher's best K places too
-    and take the best one (``ServoStateWrapper``; 3-axis variants; demos must have been recorded with
-    the same; 0: off)."""
+    and take the best one (``ServoStateWrapper``; None: 8 on 3-axis variants, whose e_s comes from the
+    goal registration; 0: off); demos must have been recorded with the same."""
     num_distractors: int = 4
     """Distractor objects per scene."""
     num_envs: int = 1
@@ -199,7 +199,7 @@ def run_settings(cfg: TrainConfig) -> dict:
     (``matcher_settings``), so that a run trained on another state is not resumed."""
     flat = json.loads(json.dumps(asdict(cfg), default=str))
     flat.pop("out")
-    flat |= scale_settings(variant_action_dim(cfg.variant)) | matcher_settings(cfg.matcher)
+    flat |= scale_settings(variant_action_dim(cfg.variant), cfg.relocalise) | matcher_settings(cfg.matcher)
     if cfg.demos is not None:
         flat["demos"] = str(Path(cfg.demos).resolve())
     nested = ("sac", "warmstart")
@@ -265,8 +265,9 @@ def train(cfg: TrainConfig) -> dict:
         raise ValueError("the warm start sets these SAC options itself: " + "; ".join(shadowed))
     if cfg.bc_warmstart:  # refuse demos of other settings before anything is built or written
         from pipeline.rl.demos import check_demo_settings  # imports lerobot: only when needed
-        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history, relocalise=cfg.relocalise,
-                            **scale_settings(variant_action_dim(cfg.variant)), **matcher_settings(cfg.matcher))
+        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history,
+                            **scale_settings(variant_action_dim(cfg.variant), cfg.relocalise),
+                            **matcher_settings(cfg.matcher))
     checkpoint = cfg.out / CHECKPOINT
     state = load_checkpoint(checkpoint) if checkpoint.exists() else None
     changes = _resume_changes(cfg, state) if state is not None else {}
