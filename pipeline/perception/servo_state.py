@@ -26,9 +26,9 @@ on the goal image about the matched centres (``goal_registration.GoalRegistratio
 and e_s is the matcher's where the registration cannot be made, the target near the image border);
 ``"matcher"`` takes the matcher's own scale estimate. The 2-axis state is unchanged.
 **Relocalisation** (``relocalise=K``, goal registration only; default ``RELOCALISE_PLACES`` there,
-0 = off): where the registration
-about the match scores below ``RELOCALISE_BELOW`` (or cannot be made), the matcher's best K places
-(``candidate_places``) are registered too, and the best one replaces the match if it scores at least
+0 = off): where the registration about the match scores below ``RELOCALISE_BELOW`` (or cannot be
+made), the matcher's best K places (``candidate_places``) are registered too, and the best one
+replaces the match (its x, y, fused score as gamma, and its registered e_s) if it scores at least
 ``RELOCALISE_BELOW`` and ``RELOCALISE_MARGIN`` above the match. The target sits in a rigid scene that
 the goal image shows around it, so a 193 px window tells it from a look-alike that the 32 px template
 cannot (docs/design.md, "Relocalisation").
@@ -242,6 +242,8 @@ class ServoStateWrapper(gym.Wrapper):
         for k in weak:
             centres = places[k][:, :2].cpu()
             count = len(centres)
+            if not count:  # no finite peak at all
+                continue
             log_sigma, scores = self.registration.log_scale(images[k:k + 1].expand(count, -1, -1, -1),
                                                             [self._goals[k]] * count, centres,
                                                             self.desired_feature[k:k + 1].expand(count, 2))
