@@ -217,9 +217,16 @@ class HierarchicalNCCMatcher(TemplateMatcher):
                              for weight, tap_scores, stride in zip(weights, scores, strides)))
         return fused, fine
 
-    @torch.inference_mode()
     def match_with_scale(self, images, templates) -> torch.Tensor:
         """Like ``match_batch``, plus the scale estimate: (B, 4) float32 (x, y, score, sigma), x, y in px."""
+        return self.match_with_places(images, templates, 0)[0]
+
+    @torch.inference_mode()
+    def match_with_places(self, images, templates, count: int) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """``match_with_scale``'s (B, 4), and per image up to ``count`` distinct places of the same first
+        grid, best first: (K, 3) x, y in px and the fused score (local maxima of every scale, at least
+        ``Verification.separation_px`` apart; none for ``count`` 0). For a caller with other evidence of
+        where the target is (``ServoStateWrapper``'s relocalisation); one pass serves both."""
         images, prepared = self.checked_inputs(images, templates)
         fused, stride = self.fused_maps(images, prepared)
         matches = self._best_of_scales(self._peaks(fused, stride, prepared))
@@ -227,7 +234,10 @@ class HierarchicalNCCMatcher(TemplateMatcher):
             for b, places in enumerate(self._ambiguous_places(fused, stride, prepared)):
                 if places is not None:  # one prepared template may serve every image
                     matches[b] = self._verified(images[b], places, prepared.verifiers[b if prepared.count > 1 else 0])
-        return matches.float().to(images.device)
+        separation = (self.verification or Verification()).separation_px
+        places = [torch.tensor(kept, device=images.device)
+                  for kept in self._places(fused, stride, prepared, count, separation)] if count else []
+        return matches.float().to(images.device), places
 
     def _peaks(self, fused: list[torch.Tensor], stride: int, prepared: PreparedTemplates) -> torch.Tensor:
         """Each scale's refined peak in the caller's px: (B, scales, 3) x, y, score."""
@@ -244,17 +254,6 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         log_scale = torch.tensor(self.scales, device=best.device).log()
         sigma = _refined_scale(peaks[..., 2], best, log_scale).exp()
         return torch.cat([peaks[index, best], sigma[:, None]], -1)
-
-    @torch.inference_mode()
-    def candidate_places(self, images, templates, count: int) -> list[torch.Tensor]:
-        """Per image, up to ``count`` distinct places of the first grid, best first: (K, 3) x, y in px and
-        the fused score (local maxima of every scale, at least ``Verification.separation_px`` apart).
-        For a caller with other evidence of where the target is (``ServoStateWrapper``'s relocalisation)."""
-        images, prepared = self.checked_inputs(images, templates)
-        fused, stride = self.fused_maps(images, prepared)
-        separation = (self.verification or Verification()).separation_px
-        return [torch.tensor(kept, device=images.device) for kept in self._places(fused, stride, prepared, count,
-                                                                                  separation)]
 
     def _places(self, fused: list[torch.Tensor], stride: int, prepared: PreparedTemplates, count: int,
                 separation_px: float) -> list[list[tuple[float, float, float]]]:

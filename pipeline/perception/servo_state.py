@@ -27,9 +27,9 @@ and e_s is the matcher's where the registration cannot be made, the target near 
 ``"matcher"`` takes the matcher's own scale estimate. The 2-axis state is unchanged.
 **Relocalisation** (``relocalise=K``, goal registration only; default ``RELOCALISE_PLACES`` there,
 0 = off): where the registration about the match scores below ``RELOCALISE_BELOW`` (or cannot be
-made), the matcher's best K places (``candidate_places``) are registered too, and the best one
-replaces the match (its x, y, fused score as gamma, and its registered e_s) if it scores at least
-``RELOCALISE_BELOW`` and ``RELOCALISE_MARGIN`` above the match. The target sits in a rigid scene that
+made), the matcher's best K places (``match_with_places``: the same pass as the match) are
+registered too, and the best one replaces the match (its x, y, fused score as gamma, and its
+registered e_s) if it scores at least ``RELOCALISE_BELOW`` and ``RELOCALISE_MARGIN`` above the match. The target sits in a rigid scene that
 the goal image shows around it, so a 193 px window tells it from a look-alike that the 32 px template
 cannot (docs/design.md, "Relocalisation").
 
@@ -149,9 +149,9 @@ class ServoStateWrapper(gym.Wrapper):
         self.registration = GoalRegistration() if self.with_scale and scale_source == "goal_registration" else None
         if relocalise is None:
             relocalise = default_relocalise(self.action_dim, scale_source)
-        if relocalise < 0 or (relocalise and (self.registration is None or not hasattr(self.matcher, "candidate_places"))):
+        if relocalise < 0 or (relocalise and (self.registration is None or not hasattr(self.matcher, "match_with_places"))):
             raise ValueError(f"relocalise={relocalise}: checking K >= 1 places needs a 3-axis action with "
-                             f"scale_source='goal_registration' and a matcher with candidate_places "
+                             f"scale_source='goal_registration' and a matcher with match_with_places "
                              f"(hncc_mobilenet_v2); 0 turns it off")
         self.relocalise = relocalise
         self.relocalised = 0
@@ -200,13 +200,17 @@ class ServoStateWrapper(gym.Wrapper):
         """Adds ``state`` and ``matched_px``; ``reset`` (num_envs,) bool marks envs just reset, whose
         history restarts from copies of s(0) (None: a step)."""
         wrist = obs["sensor_data"]["wrist"]["rgb"]
-        match = self._match(wrist)
+        if self.relocalise:
+            match, places = self.matcher.match_with_places(wrist, self._templates, self.relocalise)
+            match = match.to(self.device)
+        else:
+            match = self._match(wrist)
         registered = None
         if self.registration is not None:
             registered, registration_score = self.registration.log_scale(wrist, self._goals, match[:, :2],
                                                                          self.desired_feature)
             if self.relocalise:
-                match, registered = self._relocalised(wrist, match, registered, registration_score)
+                match, registered = self._relocalised(wrist, match, places, registered, registration_score)
             registered = registered.to(self.device)
         error = (match[:, :2] - self.desired_feature) / HALF_IMAGE_PX
         found = torch.isfinite(error).all(-1)
@@ -230,20 +234,18 @@ class ServoStateWrapper(gym.Wrapper):
         obs["matched_px"] = match[:, :2]
         return obs
 
-    def _relocalised(self, images: torch.Tensor, match: torch.Tensor, registered: torch.Tensor,
-                     score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _relocalised(self, images: torch.Tensor, match: torch.Tensor, places: list[torch.Tensor],
+                     registered: torch.Tensor, score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``match`` (num_envs, 4) and its registered log sigma (num_envs,), with each weakly registered
-        env's match replaced by a better-registered one of the matcher's places (module docstring)."""
+        env's match replaced by a better-registered one of its ``places`` ((K, 3) x, y px, fused score;
+        module docstring)."""
         weak = (~(score >= RELOCALISE_BELOW)).nonzero().flatten().tolist()  # NaN is weak
         if not weak:
             return match, registered
         match, registered = match.clone(), registered.clone()
-        places = self.matcher.candidate_places(images, self._templates, self.relocalise)
         for k in weak:
             centres = places[k][:, :2].cpu()
             count = len(centres)
-            if not count:  # no finite peak at all
-                continue
             log_sigma, scores = self.registration.log_scale(images[k:k + 1].expand(count, -1, -1, -1),
                                                             [self._goals[k]] * count, centres,
                                                             self.desired_feature[k:k + 1].expand(count, 2))
