@@ -51,6 +51,11 @@ class Episode:
     matched_px: list = field(default_factory=list)
     """With ``record``: matcher peak (x, y) in pixels per recorded image (servo env only)."""
     scores: list = field(default_factory=list)
+    relocalised: list = field(default_factory=list)
+    """With ``record`` and relocalisation on: per recorded image, whether its match is a relocalised place."""
+    relocalised_steps: int | None = None
+    """Relocalisation on (``obs["relocalised"]``): observations the policy acted on whose match was
+    a relocalised place; None where it is off."""
     states: list = field(default_factory=list)
     """Servo env, every episode: the policy state s (obs["state"] row) before each action."""
     actions: list = field(default_factory=list)
@@ -65,9 +70,10 @@ class Episode:
     ``obs["extra"]["camera_mount"]`` at reset; None otherwise."""
 
     def metrics(self) -> dict:
+        relocalised = {} if self.relocalised_steps is None else dict(relocalised_steps=self.relocalised_steps)
         return dict(seed=self.seed, success=self.success, final_px_error=self.final_px_error,
                     final_height_error_cm=self.final_height_error_cm, steps_to_threshold=self.steps_to_threshold,
-                    episode_return=self.episode_return, length=self.length)
+                    episode_return=self.episode_return, length=self.length, **relocalised)
 
 
 @dataclass
@@ -101,6 +107,8 @@ def _record(episode: Episode, obs: dict, i: int):
     if "matched_px" in obs:
         episode.matched_px.append(obs["matched_px"][i].cpu().numpy())
         episode.scores.append(float(obs["state"][i, 2]))
+    if "relocalised" in obs:
+        episode.relocalised.append(bool(obs["relocalised"][i]))
 
 
 def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[Step], None] | None = None,
@@ -134,7 +142,7 @@ def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[S
             reset_obs, _ = env.reset(seed=starting, options={"env_idx": indices})
             obs = reset_obs
         for i, seed in zip(indices, starting):
-            episode = running[i] = Episode(seed=seed)
+            episode = running[i] = Episode(seed=seed, relocalised_steps=0 if "relocalised" in obs else None)
             if "camera_mount" in obs["extra"]:
                 episode.camera_mount = obs["extra"]["camera_mount"][i].cpu().numpy()
             recording.discard(i)
@@ -164,6 +172,8 @@ def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[S
                 episode.states.append(obs["state"][i].cpu().numpy())
                 episode.actions.append(action[i].cpu().numpy())
                 episode.px_errors.append(float(info["px_error"][i]))
+            if "relocalised" in obs:
+                episode.relocalised_steps += bool(obs["relocalised"][i])
             if i in recording:
                 _record(episode, next_obs, i)
             if step.done or (max_steps is not None and episode.length >= max_steps):
@@ -189,8 +199,15 @@ def run_episode(env, policy: Policy, seed: int, **kwargs) -> Episode:
 
 
 def summarize(episodes: list[Episode]) -> dict:
-    """Success rate, median final pixel error, median steps to threshold, mean return and length."""
+    """Success rate, median final pixel error, median steps to threshold, mean return and length;
+    with relocalisation on, also the share of steps whose match was relocalised and the number of
+    episodes with at least one such step."""
     steps = [e.steps_to_threshold for e in episodes if e.steps_to_threshold is not None]
+    relocalised = [e for e in episodes if e.relocalised_steps is not None]
+    if relocalised:
+        relocalised = dict(relocalised_step_share=sum(e.relocalised_steps for e in relocalised)
+                           / max(1, sum(e.length for e in relocalised)),
+                           episodes_relocalised=sum(e.relocalised_steps > 0 for e in relocalised))
     return dict(
         episodes=len(episodes),
         success_rate=float(np.mean([e.success for e in episodes])) if episodes else float("nan"),
@@ -198,6 +215,7 @@ def summarize(episodes: list[Episode]) -> dict:
         median_steps_to_threshold=float(np.median(steps)) if steps else None,
         mean_return=float(np.mean([e.episode_return for e in episodes])) if episodes else float("nan"),
         mean_length=float(np.mean([e.length for e in episodes])) if episodes else float("nan"),
+        **(relocalised or {}),
     )
 
 

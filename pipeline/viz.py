@@ -26,9 +26,10 @@ def _saved(fig, path: Path, dpi: int = 110) -> Path:
 def save_servo_strip(path: Path, frames: Sequence[np.ndarray], steps: Sequence[int], template: np.ndarray,
                      desired_px: tuple[float, float], true_px: Sequence[np.ndarray],
                      matched_px: Sequence[np.ndarray] | None = None, scores: Sequence[float] | None = None,
-                     title: str = "") -> Path:
+                     relocalised: Sequence[bool] | None = None, title: str = "") -> Path:
     """One row: the template, then wrist frames with the desired point (+), the true target
-    centre (o) and, when given, the matcher's peak (x) with its NCC score."""
+    centre (o) and, when given, the matcher's peak (x) with its NCC score; a peak that
+    relocalisation put there (``relocalised``) is drawn in cyan and its frame titled "reloc."."""
     n = len(frames) + 1
     fig, axes = plt.subplots(1, n, figsize=(2.3 * n, 2.6))
     axes[0].imshow(template, interpolation="nearest")
@@ -39,21 +40,26 @@ def save_servo_strip(path: Path, frames: Sequence[np.ndarray], steps: Sequence[i
         ax.plot(*true_px[k], "o", mfc="none", mec="red", ms=10, mew=1.5)
         label = f"step {steps[k]}"
         if matched_px is not None:
-            ax.plot(*matched_px[k], "x", color="yellow", ms=10, mew=2)
+            moved = relocalised is not None and relocalised[k]
+            ax.plot(*matched_px[k], "x", color="cyan" if moved else "yellow", ms=10, mew=2)
             if scores is not None:
                 label += f"  $\\gamma$={scores[k]:.2f}"
+            label += "  reloc." if moved else ""
         ax.set_title(label, fontsize=9)
     for ax in axes:
         ax.set_xticks([])
         ax.set_yticks([])
     legend = "+ desired   o true target" + ("   x match" if matched_px is not None else "")
+    legend += "   cyan x: relocalised" if relocalised is not None and any(relocalised) else ""
     fig.suptitle(f"{title}    {legend}" if title else legend, fontsize=9)
     return _saved(fig, path)
 
 
-def pick_frames(num_frames: int, count: int = 6) -> list[int]:
-    """``count`` indices spread evenly over an episode of ``num_frames`` frames (first and last included)."""
-    return sorted(set(np.linspace(0, num_frames - 1, min(count, num_frames)).round().astype(int).tolist()))
+def pick_frames(num_frames: int, count: int = 6, include: Sequence[int] = ()) -> list[int]:
+    """``count`` indices spread evenly over an episode of ``num_frames`` frames (first and last
+    included), plus those in ``include``."""
+    spread = np.linspace(0, num_frames - 1, min(count, num_frames)).round().astype(int).tolist()
+    return sorted(set(spread) | set(include))
 
 
 def save_training_plots(out: Path, episodes: list[dict], evals: list[dict], title: str = "") -> list[Path]:

@@ -11,7 +11,8 @@ return; then the final pixel errors side by side (median, quartiles, and the sha
 that ended closer to the goal than --reference did on the same seed; default reference: the first
 checkpoint, e.g. BC beside BC + SAC). Writes results.json, final_error.json, results.md (both
 tables), episodes.csv (one row per controller and episode), a servoing strip per controller
-(first episode, the matcher's peak marked) and an action trace per controller (actions_NAME.png:
+(first episode, the matcher's peak marked; cyan where relocalisation moved it, with its first such
+frame included) and an action trace per controller (actions_NAME.png:
 its first failed episode, else the first; per axis its action beside the IBVS law's on the same
 matcher state, and the true pixel error) to --out; prints one JSON line per controller, one
 with the final-error comparison, the last line being all summaries together. With ``--by-psi``
@@ -38,12 +39,12 @@ from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_t
                                  evaluate, evaluate_on_ray, final_error_comparison, final_error_table,
                                  make_controller, markdown_table, save_action_picture)
 from pipeline.perception import MatcherName  # noqa: E402
-from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, SCALE_SOURCES  # noqa: E402
+from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, SCALE_SOURCES, relocalise_problem  # noqa: E402
 from pipeline.distributed import with_ray_default  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
 from pipeline.viz import pick_frames, save_psi_plot, save_servo_strip  # noqa: E402
 from tasks import Variant  # noqa: E402
-from tasks.visual_servo import CONTROL_MODES, UNCALIBRATED_VARIANTS  # noqa: E402
+from tasks.visual_servo import CONTROL_MODES, UNCALIBRATED_VARIANTS, variant_action_dim  # noqa: E402
 from tasks.ur5e import WRIST_CAMERA_SIZE  # noqa: E402
 
 
@@ -112,6 +113,9 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     if args.by_psi and args.variant not in UNCALIBRATED_VARIANTS:
         sys.exit(f"evaluate: --by-psi needs a variant with a drawn camera mount {UNCALIBRATED_VARIANTS}, "
                  f"not {args.variant!r}")
+    relocalise = relocalise_problem(variant_action_dim(args.variant), args.scale_source, args.relocalise)
+    if relocalise:
+        sys.exit(f"evaluate: --variant {args.variant} --relocalise {args.relocalise}: {relocalise}")
     labels = (list(checkpoints) if "checkpoint" in controllers else [])
     labels += [f"{label}+trim" for label in labels] if args.trim else []
     labels += [c for c in controllers if c != "checkpoint"]
@@ -158,10 +162,11 @@ def main(argv=None) -> dict:
             results[name] = summary
             episodes_by_name[name] = episodes
             first = episodes[0]
-            idx = pick_frames(len(first.images))
+            idx = pick_frames(len(first.images), include=[i for i, moved in enumerate(first.relocalised) if moved][:1])
             save_servo_strip(args.out / f"strip_{name}.png", [first.images[i] for i in idx], idx, first.template,
                              (WRIST_CAMERA_SIZE / 2, WRIST_CAMERA_SIZE / 2), [first.true_px[i] for i in idx],
                              matched_px=[first.matched_px[i] for i in idx], scores=[first.scores[i] for i in idx],
+                             relocalised=[first.relocalised[i] for i in idx] if first.relocalised else None,
                              title=f"{name}, seed {first.seed}")
             save_action_picture(args.out / f"actions_{name}.png", name, episodes, args.ibvs_gain)
             print(json.dumps({"controller": name, **summary}))

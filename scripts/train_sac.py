@@ -26,7 +26,9 @@ import _runtime_env  # noqa: F401,E402  (before torch)
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-from tasks.visual_servo import UNCALIBRATED_VARIANTS  # noqa: E402
+from tasks.visual_servo import UNCALIBRATED_VARIANTS, variant_action_dim  # noqa: E402
+
+from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, relocalise_problem  # noqa: E402
 
 from pipeline.rl.train import (CHECKPOINT, CheckpointError, DemoSettingsError, ResumeMismatchError,  # noqa: E402
                                 TrainConfig, shadowed_sac_options, train)
@@ -48,6 +50,7 @@ def parse_args(argv=None) -> TrainConfig:
     args = tyro.cli(TrainArgs, args=argv, description=__doc__)
     out = args.out
     shadowed = shadowed_sac_options(args.sac) if args.bc_warmstart else []
+    relocalise = relocalise_problem(variant_action_dim(args.variant), DEFAULT_SCALE_SOURCE, args.relocalise)
     problems = [message for failed, message in (
         (args.online_episodes < 0, "--online-episodes must be >= 0"),
         (args.num_envs < 1, "--num-envs must be >= 1"),
@@ -64,6 +67,7 @@ def parse_args(argv=None) -> TrainConfig:
         (args.sac.image_rotation_augment and args.variant in UNCALIBRATED_VARIANTS,
          f"--sac.image-rotation-augment assumes a calibrated camera, and --variant {args.variant} hides its mount: "
          "use --sac.mount-rotation-augment"),
+        (relocalise is not None, f"--variant {args.variant} --relocalise {args.relocalise}: {relocalise}"),
         (args.bc_warmstart and (args.demos is None or not (args.demos / "meta" / "info.json").is_file()),
          f"--demos {args.demos} is not a LeRobot dataset; record one with scripts/collect_demos.py"),
     ) if failed]

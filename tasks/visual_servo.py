@@ -112,6 +112,8 @@ CONTROL_MODES = {"default": "pd_tool_vel", "realistic": "pd_tool_vel_z", "uncali
 def variant_action_dim(variant: str, control_mode: str | None = None) -> int:
     """Action size of ``variant`` under ``control_mode`` (None: the variant's own): 3 with v_z, else 2."""
     return 3 if (control_mode or CONTROL_MODES[variant]) == "pd_tool_vel_z" else 2
+
+
 REALISTIC_SCENE_VARIANTS = ("realistic", "hard")
 """Variants on the textured scenes with a drawn start height."""
 UNCALIBRATED_VARIANTS = ("uncalibrated", "hard")

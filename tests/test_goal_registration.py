@@ -176,15 +176,50 @@ def test_relocalisation_finds_the_target_that_the_template_alone_misses():
     env = make_servo_env("hncc_mobilenet_v2", variant="realistic")  # on by default where it applies
     try:
         assert env.relocalise == 8
-        def first_match_error(seed: int) -> float:
+        def first_match_error(seed: int, relocalised: bool | None) -> float:
             obs, _ = env.reset(seed=seed)
+            assert (obs["relocalised"].tolist() if "relocalised" in obs else [None]) == [relocalised]
             return float(torch.linalg.norm(obs["matched_px"][0] - obs["extra"]["target_pixel"][0]))
 
-        assert first_match_error(1_000_007) < 8 and env.relocalised == 1
-        assert first_match_error(1_000_001) < 8 and env.relocalised == 1
+        assert first_match_error(1_000_007, True) < 8 and env.relocalised == 1
+        assert first_match_error(1_000_001, False) < 8 and env.relocalised == 1
         env.relocalise = 0
-        assert first_match_error(1_000_007) > 100
+        assert first_match_error(1_000_007, None) > 100
     finally:
         env.close()
     with pytest.raises(ValueError, match="scale_source='goal_registration'"):
         make_servo_env("hncc_mobilenet_v2", variant="default", relocalise=8)
+
+
+def test_every_script_refuses_relocalisation_where_there_is_no_goal_registration_in_one_line(tmp_path):
+    """--relocalise K on a 2-axis variant (or with the matcher's e_s) is refused by the arguments'
+    check, naming the flag and the fix, before anything is built or written."""
+    import collect_demos
+    import evaluate
+    import train_sac
+
+    out = tmp_path / "out"
+    for parse, extra in ((evaluate.parse_args, ["--controllers", "ibvs", "--out", str(out)]),
+                         (train_sac.parse_args, ["--out", str(out)]),
+                         (collect_demos.parse_args, ["--root", str(out)])):
+        for variant in ("default", "uncalibrated"):
+            with pytest.raises(SystemExit, match=f"--variant {variant} --relocalise 8: .*2-axis.*use 0"):
+                parse(["--variant", variant, "--relocalise", "8", *extra])
+        with pytest.raises(SystemExit, match="--relocalise -1: .*>= 0"):
+            parse(["--variant", "realistic", "--relocalise", "-1", *extra])
+        parse(["--variant", "default", "--relocalise", "0", *extra])  # off is always allowed
+    with pytest.raises(SystemExit, match="scale_source='matcher': use 0"):
+        evaluate.parse_args(["--variant", "realistic", "--scale-source", "matcher", "--relocalise", "8",
+                             "--controllers", "ibvs"])
+    assert not out.exists()
+
+
+def test_summaries_count_relocalised_steps_only_where_relocalisation_ran():
+    from pipeline.rollout import Episode, summarize
+
+    on = [Episode(seed=0, length=10, relocalised_steps=4), Episode(seed=1, length=30, relocalised_steps=0)]
+    summary = summarize(on)
+    assert summary["relocalised_step_share"] == pytest.approx(0.1) and summary["episodes_relocalised"] == 1
+    assert on[0].metrics()["relocalised_steps"] == 4
+    off = [Episode(seed=0, length=10)]
+    assert "relocalised_step_share" not in summarize(off) and "relocalised_steps" not in off[0].metrics()

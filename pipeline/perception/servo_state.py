@@ -29,9 +29,11 @@ and e_s is the matcher's where the registration cannot be made, the target near 
 0 = off): where the registration about the match scores below ``RELOCALISE_BELOW`` (or cannot be
 made), the matcher's best K places (``match_with_places``: the same pass as the match) are
 registered too, and the best one replaces the match (its x, y, fused score as gamma, and its
-registered e_s) if it scores at least ``RELOCALISE_BELOW`` and ``RELOCALISE_MARGIN`` above the match. The target sits in a rigid scene that
-the goal image shows around it, so a 193 px window tells it from a look-alike that the 32 px template
-cannot (docs/design.md, "Relocalisation").
+registered e_s) if it scores at least ``RELOCALISE_BELOW`` and ``RELOCALISE_MARGIN`` above the
+match. The target sits in a rigid scene that the goal image shows around it, so a 193 px window
+tells it from a look-alike that the 32 px template cannot (docs/design.md, "Relocalisation").
+With it on, ``obs["relocalised"]`` (num_envs,) bool marks the envs whose match this observation
+was replaced.
 
 **History** (``history=k``, default 0): ``obs["state"]`` stacks the last k+1 per-step states, oldest
 first, s(t-k), ..., s(t-1), s(t) (so the current one, with a(t-1) last, stays at the end); right after
@@ -72,6 +74,21 @@ def default_relocalise(action_dim: int, scale_source: str = DEFAULT_SCALE_SOURCE
     """Places checked by relocalisation unless told otherwise: ``RELOCALISE_PLACES`` for 3-axis
     states whose e_s comes from the goal registration, else 0 (off; it needs the registration)."""
     return RELOCALISE_PLACES if action_dim == SCALE_ACTION_DIM and scale_source == "goal_registration" else 0
+
+
+def relocalise_problem(action_dim: int, scale_source: str, relocalise: int | None) -> str | None:
+    """Why ``relocalise`` places cannot be checked on the state of an ``action_dim``-axis action
+    whose e_s comes from ``scale_source``, or None where they can (or None/0 asks for nothing)."""
+    if not relocalise:
+        return None
+    if relocalise < 0:
+        return f"relocalise={relocalise}: the number of places checked must be >= 0 (0 turns it off)"
+    if action_dim != SCALE_ACTION_DIM or scale_source != "goal_registration":
+        state = ("a 2-axis state (no e_s)" if action_dim != SCALE_ACTION_DIM
+                 else f"a 3-axis state whose e_s comes from scale_source={scale_source!r}")
+        return (f"relocalise={relocalise} registers places on the goal image, which only 3-axis states with "
+                f"scale_source='goal_registration' have (variants realistic, hard); this is {state}: use 0 (off)")
+    return None
 
 
 def scale_settings(action_dim: int, relocalise: int | None = None) -> dict:
@@ -140,6 +157,7 @@ class ServoStateWrapper(gym.Wrapper):
             **env.observation_space.spaces,
             "state": gym.spaces.Box(np.tile(low, (self.num_envs, 1)), np.tile(-low, (self.num_envs, 1)), dtype=np.float32),
             "matched_px": gym.spaces.Box(-np.inf, np.inf, (self.num_envs, 2), dtype=np.float32),
+            **({"relocalised": gym.spaces.MultiBinary(self.num_envs)} if relocalise else {}),
         })
         self._templates = None
         self.desired_feature = torch.zeros(self.num_envs, 2, device=self.device)
@@ -149,10 +167,12 @@ class ServoStateWrapper(gym.Wrapper):
         self.registration = GoalRegistration() if self.with_scale and scale_source == "goal_registration" else None
         if relocalise is None:
             relocalise = default_relocalise(self.action_dim, scale_source)
-        if relocalise < 0 or (relocalise and (self.registration is None or not hasattr(self.matcher, "match_with_places"))):
-            raise ValueError(f"relocalise={relocalise}: checking K >= 1 places needs a 3-axis action with "
-                             f"scale_source='goal_registration' and a matcher with match_with_places "
-                             f"(hncc_mobilenet_v2); 0 turns it off")
+        problem = relocalise_problem(self.action_dim, scale_source, relocalise)
+        if problem is None and relocalise and not hasattr(self.matcher, "match_with_places"):
+            problem = (f"relocalise={relocalise} needs a matcher that returns its best places (match_with_places: "
+                       f"hncc_mobilenet_v2), not {self.matcher.name!r}; 0 turns it off")
+        if problem:
+            raise ValueError(problem)
         self.relocalise = relocalise
         self.relocalised = 0
         """Matches replaced by a better-registered place since the wrapper was made."""
@@ -210,7 +230,8 @@ class ServoStateWrapper(gym.Wrapper):
             registered, registration_score = self.registration.log_scale(wrist, self._goals, match[:, :2],
                                                                          self.desired_feature)
             if self.relocalise:
-                match, registered = self._relocalised(wrist, match, places, registered, registration_score)
+                match, registered, obs["relocalised"] = self._relocalised(wrist, match, places, registered,
+                                                                          registration_score)
             registered = registered.to(self.device)
         error = (match[:, :2] - self.desired_feature) / HALF_IMAGE_PX
         found = torch.isfinite(error).all(-1)
@@ -235,13 +256,14 @@ class ServoStateWrapper(gym.Wrapper):
         return obs
 
     def _relocalised(self, images: torch.Tensor, match: torch.Tensor, places: list[torch.Tensor],
-                     registered: torch.Tensor, score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                     registered: torch.Tensor, score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``match`` (num_envs, 4) and its registered log sigma (num_envs,), with each weakly registered
         env's match replaced by a better-registered one of its ``places`` ((K, 3) x, y px, fused score;
-        module docstring)."""
+        module docstring), and (num_envs,) bool: which were replaced."""
+        replaced = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         weak = (~(score >= RELOCALISE_BELOW)).nonzero().flatten().tolist()  # NaN is weak
         if not weak:
-            return match, registered
+            return match, registered, replaced
         match, registered = match.clone(), registered.clone()
         for k in weak:
             centres = places[k][:, :2].cpu()
@@ -254,8 +276,9 @@ class ServoStateWrapper(gym.Wrapper):
             if scores[best] >= RELOCALISE_BELOW and scores[best] > current + RELOCALISE_MARGIN:
                 match[k, :3] = places[k][best].to(match)
                 registered[k] = log_sigma[best]
-                self.relocalised += 1
-        return match, registered
+                replaced[k] = True
+        self.relocalised += int(replaced.sum())
+        return match, registered, replaced
 
     def _matcher_reward(self, fail: torch.Tensor) -> torch.Tensor:
         """Eq. 4 on the matcher's error; a failing step brings the episode's return to FAIL_RETURN."""
