@@ -173,7 +173,7 @@ def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[S
                 episode.actions.append(action[i].cpu().numpy())
                 episode.px_errors.append(float(info["px_error"][i]))
             if "relocalised" in obs:
-                episode.relocalised_steps += bool(obs["relocalised"][i])
+                episode.relocalised_steps = (episode.relocalised_steps or 0) + bool(obs["relocalised"][i])
             if i in recording:
                 _record(episode, next_obs, i)
             if step.done or (max_steps is not None and episode.length >= max_steps):
@@ -203,11 +203,10 @@ def summarize(episodes: list[Episode]) -> dict:
     with relocalisation on, also the share of steps whose match was relocalised and the number of
     episodes with at least one such step."""
     steps = [e.steps_to_threshold for e in episodes if e.steps_to_threshold is not None]
-    relocalised = [e for e in episodes if e.relocalised_steps is not None]
-    if relocalised:
-        relocalised = dict(relocalised_step_share=sum(e.relocalised_steps for e in relocalised)
-                           / max(1, sum(e.length for e in relocalised)),
-                           episodes_relocalised=sum(e.relocalised_steps > 0 for e in relocalised))
+    counted = [e for e in episodes if e.relocalised_steps is not None]
+    relocalisation = dict(relocalised_step_share=sum(e.relocalised_steps for e in counted)
+                          / max(1, sum(e.length for e in counted)),
+                          episodes_relocalised=sum(e.relocalised_steps > 0 for e in counted)) if counted else {}
     return dict(
         episodes=len(episodes),
         success_rate=float(np.mean([e.success for e in episodes])) if episodes else float("nan"),
@@ -215,7 +214,7 @@ def summarize(episodes: list[Episode]) -> dict:
         median_steps_to_threshold=float(np.median(steps)) if steps else None,
         mean_return=float(np.mean([e.episode_return for e in episodes])) if episodes else float("nan"),
         mean_length=float(np.mean([e.length for e in episodes])) if episodes else float("nan"),
-        **(relocalised or {}),
+        **relocalisation,
     )
 
 
