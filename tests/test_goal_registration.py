@@ -41,6 +41,20 @@ def test_recovers_a_known_scale_about_the_matched_centres(sigma):
     assert float(score[0]) > 0.8
 
 
+def test_the_registration_s_ncc_is_opencv_s_best_score_over_the_shifts():
+    from pipeline.perception.goal_registration import _best_ncc_over_shifts
+
+    rng = np.random.default_rng(3)
+    scene = cv2.GaussianBlur(rng.random((90, 90)).astype(np.float32) * 255, (0, 0), 2)
+    region = np.ascontiguousarray(scene[10:75, 10:75])  # 65 px: 61 px windows, shifts of +-2
+    windows = np.stack([scene[9 + k:70 + k, 12:73] + rng.normal(0, 3, (61, 61)).astype(np.float32)
+                        for k in range(5)] + [np.full((61, 61), 7.0, np.float32)])
+    expected = [cv2.matchTemplate(region, w, cv2.TM_CCOEFF_NORMED).max() for w in windows[:-1]]
+    scores = _best_ncc_over_shifts(region, windows)
+    np.testing.assert_allclose(scores[:-1], expected, atol=5e-5)
+    assert scores[-1] == 0 and scores[1] > 0.9  # a flat window; the one 2 px off lies within the shifts
+
+
 def test_no_estimate_near_the_border_for_a_lost_match_or_a_wrong_place():
     registration = GoalRegistration()
     goal = textured_goal()
