@@ -142,7 +142,7 @@ def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[S
             reset_obs, _ = env.reset(seed=starting, options={"env_idx": indices})
             obs = reset_obs
         for i, seed in zip(indices, starting):
-            episode = running[i] = Episode(seed=seed, relocalised_steps=0 if "relocalised" in obs else None)
+            episode = running[i] = Episode(seed=seed)
             if "camera_mount" in obs["extra"]:
                 episode.camera_mount = obs["extra"]["camera_mount"][i].cpu().numpy()
             recording.discard(i)

@@ -65,13 +65,31 @@ class GoalRegistration:
         matched centres (B, 2) and goal centres (B, 2) in full-resolution px (x right, y down), and
         the registration's NCC score (B,); log sigma is NaN where the centre is lost or too near the
         border or the score is below ``min_score``."""
-        log_sigma, score = np.full(len(goals), np.nan), np.full(len(goals), np.nan)
-        centres = (centres.cpu().double().numpy() + 0.5) / self.downsample - 0.5
-        goal_centres = (goal_centres.cpu().double().numpy() + 0.5) / self.downsample - 0.5
-        for k, image in enumerate(images.cpu().numpy()):
-            if np.isfinite(centres[k]).all() and np.isfinite(goal_centres[k]).all():
-                log_sigma[k], score[k] = self._register(self._grey(image), goals[k], centres[k], goal_centres[k])
+        results = [self._register_about(self._grey(image), goal, centre[None], goal_centre)
+                   for image, goal, centre, goal_centre in zip(images.cpu().numpy(), goals, centres, goal_centres)]
+        return tuple(torch.cat(parts) for parts in zip(*results)) if results else (torch.zeros(0), torch.zeros(0))
+
+    def log_scale_about_places(self, image: torch.Tensor, goal: np.ndarray, centres: torch.Tensor,
+                               goal_centre: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``log_scale`` of one wrist image (H, W, 3) uint8 against its prepared goal about each of K
+        candidate centres (K, 2) px, with the one goal centre (2,) px: log sigma (K,) and score (K,).
+        The image is turned grey once for all of them."""
+        return self._register_about(self._grey(image.cpu().numpy()), goal, centres, goal_centre)
+
+    def _register_about(self, grey: np.ndarray, goal: np.ndarray, centres: torch.Tensor,
+                        goal_centre: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``_register`` of one grey image about each of the centres (K, 2) full-resolution px (NaN
+        where a centre or the goal centre is not finite): (K,) log sigma, (K,) score, float32."""
+        goal_centre = self._downsampled(goal_centre)
+        log_sigma, score = np.full(len(centres), np.nan), np.full(len(centres), np.nan)
+        for k, centre in enumerate(self._downsampled(centres)):
+            if np.isfinite(centre).all() and np.isfinite(goal_centre).all():
+                log_sigma[k], score[k] = self._register(grey, goal, centre, goal_centre)
         return torch.from_numpy(log_sigma).float(), torch.from_numpy(score).float()
+
+    def _downsampled(self, px: torch.Tensor) -> np.ndarray:
+        """Full-resolution pixel coordinates -> those of the downsampled images (float64)."""
+        return (px.cpu().double().numpy() + 0.5) / self.downsample - 0.5
 
     def _grey(self, image: np.ndarray) -> np.ndarray:
         grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32)

@@ -266,11 +266,8 @@ class ServoStateWrapper(gym.Wrapper):
             return match, registered, replaced
         match, registered = match.clone(), registered.clone()
         for k in weak:
-            centres = places[k][:, :2].cpu()
-            count = len(centres)
-            log_sigma, scores = self.registration.log_scale(images[k:k + 1].expand(count, -1, -1, -1),
-                                                            [self._goals[k]] * count, centres,
-                                                            self.desired_feature[k:k + 1].expand(count, 2))
+            log_sigma, scores = self.registration.log_scale_about_places(images[k], self._goals[k], places[k][:, :2],
+                                                                         self.desired_feature[k])
             best = int(torch.nan_to_num(scores, nan=-math.inf).argmax())
             current = float(score[k]) if torch.isfinite(score[k]) else -math.inf
             if scores[best] >= RELOCALISE_BELOW and scores[best] > current + RELOCALISE_MARGIN:
