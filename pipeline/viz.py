@@ -4,13 +4,16 @@ All image coordinates are continuous pixels with the origin at the image's top-l
 """
 
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+if TYPE_CHECKING:
+    from pipeline.perception.goal_registration import RegistrationCurve
 
 
 def _saved(fig, path: Path, dpi: int = 110) -> Path:
@@ -52,6 +55,37 @@ def save_servo_strip(path: Path, frames: Sequence[np.ndarray], steps: Sequence[i
     legend = "+ desired   o true target" + ("   x match" if matched_px is not None else "")
     legend += "   cyan x: relocalised" if relocalised is not None and any(relocalised) else ""
     fig.suptitle(f"{title}    {legend}" if title else legend, fontsize=9)
+    return _saved(fig, path)
+
+
+def save_registration_views(path: Path, views: Sequence[tuple[str, "RegistrationCurve", float | None]],
+                            title: str = "") -> Path:
+    """One row per view (label, ``goal_registration.RegistrationCurve``, true log sigma or None): the
+    wrist window about the match, the goal window at sigma = 1, the goal window resampled by the
+    best sigma on the grid (what the registration says the wrist window is), and NCC against log sigma
+    with the best grid sigma (dot) and the truth (dashed). Windows are grey and downsampled."""
+    fig, axes = plt.subplots(len(views), 4, figsize=(10, 2.6 * len(views)), squeeze=False)
+    for row, (label, curve, truth) in zip(axes, views):
+        unit = int(np.argmin(np.abs(curve.log_scales)))
+        best = curve.best
+        panels = [(curve.wrist_window, f"{label}: wrist window"), (curve.goal_windows[unit], "goal window, sigma = 1"),
+                  (curve.goal_windows[best], f"goal window, sigma = {np.exp(curve.log_scales[best]):.3f}")]
+        for ax, (window, name) in zip(row, panels):
+            ax.imshow(window, cmap="gray", interpolation="nearest")
+            ax.set_title(name, fontsize=9)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        ax = row[3]
+        ax.plot(curve.log_scales, curve.scores, ".-")
+        ax.plot(curve.log_scales[best], curve.scores[best], "o", color="tab:orange", label="best on the grid")
+        if truth is not None:
+            ax.axvline(truth, color="k", ls="--", lw=1, label=f"truth {truth:+.3f}")
+        ax.set_xlabel("log sigma", fontsize=8)
+        ax.set_ylabel("NCC", fontsize=8)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=9)
     return _saved(fig, path)
 
 

@@ -14,8 +14,9 @@ Printed per source and height offset: the median and 90th-percentile |e_s - trut
 scenes whose e_s has the right sign (what servoing the height on e_s needs); the share whose e_s
 changes sign within +-1 cm of the goal height (a height servo on e_s then stops within 1 cm,
 ``HEIGHT_TOL``); ms per estimate (the matcher's own time excluded for the registration). Writes
-e_s_vs_height.png (median and 10-90 % band against the height), results.json and config.json to
---out. Last line: JSON ``{"sources": {NAME: {...}}}``.
+e_s_vs_height.png (median and 10-90 % band against the height), registration_views.png (what the
+registration compared in the first scene at three heights: the wrist window, the goal window resampled
+by the chosen sigma, NCC against log sigma), results.json and config.json to --out. Last line: JSON ``{"sources": {NAME: {...}}}``.
 """
 
 import json
@@ -37,8 +38,9 @@ from tqdm import tqdm  # noqa: E402
 
 import tasks  # noqa: E402
 from pipeline.perception import SCALE_MATCHER, make_matcher  # noqa: E402
-from pipeline.perception.goal_registration import GoalRegistration  # noqa: E402
+from pipeline.perception.goal_registration import GoalRegistration, RegistrationCurve  # noqa: E402
 from pipeline.perception.servo_state import SCALE_SOURCES  # noqa: E402
+from pipeline.viz import save_registration_views  # noqa: E402
 from tasks.ur5e import HOME_CAMERA_HEIGHT  # noqa: E402
 
 
@@ -56,14 +58,27 @@ class ScaleArgs:
     """Torch CPU threads."""
 
 
-def scale_errors(args: ScaleArgs) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, float]]:
-    """Heights (m), e_s per source (scenes, heights), and ms per estimate per source."""
+def pictured_offsets(offsets_cm) -> list[int]:
+    """Indices of the heights drawn in registration_views.png: -2, 0 and +2 cm where offered, else the
+    lowest, middle and highest offsets."""
+    offsets = list(offsets_cm)
+    if all(d in offsets for d in (-2.0, 0.0, 2.0)):
+        return [offsets.index(d) for d in (-2.0, 0.0, 2.0)]
+    order = np.argsort(offsets)
+    return sorted({int(order[0]), int(order[len(order) // 2]), int(order[-1])})
+
+
+def scale_errors(args: ScaleArgs) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, float],
+                                           list[tuple[str, RegistrationCurve, float]]]:
+    """Heights (m), e_s per source (scenes, heights), ms per estimate per source, and the first
+    scene's registrations at ``pictured_offsets`` (label, curve, true log sigma)."""
     env = gym.make(tasks.ENV_ID, variant="realistic", obs_mode="rgb")
     task = env.unwrapped
     matcher, registration = make_matcher(SCALE_MATCHER), GoalRegistration()
     heights = HOME_CAMERA_HEIGHT + np.asarray(args.offsets_cm) / 100
     errors = {source: np.zeros((args.scenes, len(heights))) for source in SCALE_SOURCES}
     seconds = dict.fromkeys(SCALE_SOURCES, 0.0)
+    pictured, views = pictured_offsets(args.offsets_cm), []
     for scene in tqdm(range(args.scenes), desc="scenes", unit="scene"):
         obs, _ = env.reset(seed=args.seed + scene)
         prepared = matcher.prepare(obs["extra"]["template"])
@@ -79,9 +94,13 @@ def scale_errors(args: ScaleArgs) -> tuple[np.ndarray, dict[str, np.ndarray], di
             errors["goal_registration"][scene, k] = float(registered[0])
             seconds["matcher"] += t1 - t0
             seconds["goal_registration"] += t2 - t1
+            if scene == 0 and k in pictured:
+                curve = registration.curve(view[0], goals[0], match[0, :2], goal[0, :2])
+                if curve is not None:
+                    views.append((f"{args.offsets_cm[k]:+.1f} cm", curve, float(np.log(HOME_CAMERA_HEIGHT / heights[k]))))
     env.close()
     count = args.scenes * len(heights)
-    return heights, errors, {source: 1000 * s / count for source, s in seconds.items()}
+    return heights, errors, {source: 1000 * s / count for source, s in seconds.items()}, views
 
 
 def summary(heights: np.ndarray, e_s: np.ndarray, ms: float, offsets_cm) -> dict:
@@ -130,10 +149,13 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
-    heights, errors, ms = scale_errors(args)
+    heights, errors, ms, views = scale_errors(args)
     results = {"sources": {source: summary(heights, errors[source], ms[source], args.offsets_cm)
                            for source in SCALE_SOURCES}}
     save_plot(args.out / "e_s_vs_height.png", heights, errors)
+    if views:
+        save_registration_views(args.out / "registration_views.png", views,
+                                title=f"scene seed {args.seed}: the wrist image registered on the goal image")
     (args.out / "results.json").write_text(json.dumps(results, indent=2))
     for source, figures in results["sources"].items():
         print(source, json.dumps({k: v for k, v in figures.items() if k != "by_offset_cm"}))

@@ -41,6 +41,29 @@ def test_recovers_a_known_scale_about_the_matched_centres(sigma):
     assert float(score[0]) > 0.8
 
 
+def test_the_registration_curve_shows_the_goal_window_that_matches_the_wrist_window(tmp_path):
+    from pipeline.viz import save_registration_views
+
+    registration = GoalRegistration()
+    goal = textured_goal()
+    goal_centre, centre = (127.5, 130.0), (140.2, 115.7)
+    view = zoomed(goal, 1.2, goal_centre, centre)
+    curve = registration.curve(torch.from_numpy(view), registration.prepare(torch.from_numpy(goal[None]))[0],
+                               torch.tensor(centre), torch.tensor(goal_centre))
+    assert abs(curve.log_scales[curve.best] - np.log(1.2)) <= (curve.log_scales[1] - curve.log_scales[0]) / 2 + 1e-9
+    assert curve.scores[curve.best] == pytest.approx(float(registration.log_scale(
+        torch.from_numpy(view[None]), registration.prepare(torch.from_numpy(goal[None])),
+        torch.tensor([centre]), torch.tensor([goal_centre]))[1][0]), abs=1e-6)
+    # the chosen goal window is the wrist window; the one at sigma = 1 is not
+    ncc = lambda a, b: float(np.corrcoef(a.ravel(), b.ravel())[0, 1])  # noqa: E731
+    unit = int(np.argmin(np.abs(curve.log_scales)))
+    assert ncc(curve.wrist_window, curve.goal_windows[curve.best]) > 0.9 > ncc(curve.wrist_window, curve.goal_windows[unit])
+    assert registration.curve(torch.from_numpy(view), registration.prepare(torch.from_numpy(goal[None]))[0],
+                              torch.tensor((3.0, 100.0)), torch.tensor(goal_centre)) is None  # at the border
+    path = save_registration_views(tmp_path / "views.png", [("+1 cm", curve, float(np.log(1.2)))])
+    assert path.stat().st_size > 0
+
+
 def test_the_registration_s_ncc_is_opencv_s_best_score_over_the_shifts():
     from pipeline.perception.goal_registration import _best_ncc_over_shifts
 
@@ -106,6 +129,7 @@ def test_benchmark_scale_prints_both_sources_and_draws_the_plot(tmp_path):
     registration = results["sources"]["goal_registration"]
     assert registration["median_abs_error"] < 0.02 and set(registration["by_offset_cm"]) == {"-1.0", "+0.0", "+1.0"}
     assert (tmp_path / "e_s_vs_height.png").stat().st_size > 0 and (tmp_path / "config.json").is_file()
+    assert (tmp_path / "registration_views.png").stat().st_size > 0  # -1, 0 and +1 cm, all in the image
 
 
 def test_demos_of_a_three_axis_variant_record_their_scale_source_and_old_ones_are_refused(tmp_path):

@@ -97,27 +97,46 @@ class GoalRegistration:
             return grey
         return cv2.resize(grey, None, fx=1 / self.downsample, fy=1 / self.downsample, interpolation=cv2.INTER_AREA)
 
-    def _register(self, image: np.ndarray, goal: np.ndarray, centre: np.ndarray,
-                  goal_centre: np.ndarray) -> tuple[float, float]:
+    def curve(self, image: torch.Tensor, goal: np.ndarray, centre: torch.Tensor,
+              goal_centre: torch.Tensor) -> "RegistrationCurve | None":
+        """What one registration compares, for pictures and checks: one wrist image (H, W, 3) uint8,
+        its prepared goal, the matched centre (2,) and goal centre (2,) in full-resolution px. None
+        where no window fits (a centre not finite or too near the border)."""
+        centre, goal_centre = self._downsampled(centre[None])[0], self._downsampled(goal_centre[None])[0]
+        if not (np.isfinite(centre).all() and np.isfinite(goal_centre).all()):
+            return None
+        return self._curve(self._grey(image.cpu().numpy()), goal, centre, goal_centre)
+
+    def _curve(self, image: np.ndarray, goal: np.ndarray, centre: np.ndarray,
+               goal_centre: np.ndarray) -> "RegistrationCurve | None":
+        """The NCC of every sigma about the downsampled centres (``curve``'s result), None where the
+        window would be under ``min_half_window_px``."""
         r = self.shift_px
         height, width = image.shape
         x, y = int(round(centre[0])), int(round(centre[1]))
         half = min(self.half_window_px // self.downsample, x - r, y - r, width - 1 - x - r, height - 1 - y - r)
         if half < self.min_half_window_px / self.downsample:
-            return math.nan, math.nan
+            return None
         region = image[y - half - r:y + half + r + 1, x - half - r:x + half + r + 1]
         side = 2 * half + 1
-        log_scales = self.log_scales
         windows = []
-        for log_sigma in log_scales:
+        for log_sigma in self.log_scales:
             inverse = math.exp(-log_sigma)
             # window pixel (u, v) <- goal pixel c* + ((u, v) - half) / sigma (centre at the rounded x, y)
             to_goal = np.array([[inverse, 0, goal_centre[0] - (half + centre[0] - x) * inverse],
                                 [0, inverse, goal_centre[1] - (half + centre[1] - y) * inverse]], np.float32)
             windows.append(cv2.warpAffine(goal, to_goal, (side, side), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                           borderMode=cv2.BORDER_REFLECT))
-        scores = _best_ncc_over_shifts(region, np.stack(windows))
-        best = int(np.nan_to_num(scores, nan=-1.0).argmax())
+        windows = np.stack(windows)
+        return RegistrationCurve(self.log_scales, _best_ncc_over_shifts(region, windows), region[r:r + side, r:r + side], windows)
+
+    def _register(self, image: np.ndarray, goal: np.ndarray, centre: np.ndarray,
+                  goal_centre: np.ndarray) -> tuple[float, float]:
+        curve = self._curve(image, goal, centre, goal_centre)
+        if curve is None:
+            return math.nan, math.nan
+        scores, log_scales = curve.scores, curve.log_scales
+        best = curve.best
         if not scores[best] >= self.min_score:
             return math.nan, float(scores[best])
         shift = 0.0
@@ -126,6 +145,24 @@ class GoalRegistration:
             if curvature < 0:
                 shift = float(np.clip(0.5 * (scores[best - 1] - scores[best + 1]) / curvature, -0.5, 0.5))
         return float(log_scales[best] + shift * (log_scales[1] - log_scales[0])), float(scores[best])
+
+
+@dataclass(frozen=True)
+class RegistrationCurve:
+    """One registration's evidence, in the downsampled grey images (``GoalRegistration.downsample``).
+
+    log_scales: (S,) the log sigma grid; scores: (S,) best NCC over the shifts at each; wrist_window:
+    (n, n) the wrist image about the matched centre (unshifted); goal_windows: (S, n, n) the goal
+    image about its centre resampled by each sigma into the wrist window's frame."""
+    log_scales: np.ndarray
+    scores: np.ndarray
+    wrist_window: np.ndarray
+    goal_windows: np.ndarray
+
+    @property
+    def best(self) -> int:
+        """Index of the best-scoring sigma on the grid (before the parabola)."""
+        return int(np.nan_to_num(self.scores, nan=-1.0).argmax())
 
 
 def _best_ncc_over_shifts(region: np.ndarray, windows: np.ndarray) -> np.ndarray:
