@@ -288,6 +288,40 @@ def test_hncc_verification_equals_a_pass_over_the_whole_image_at_its_resolution(
         torch.testing.assert_close(verified, whole, atol=0.02, rtol=0)
 
 
+def test_verified_cnn_first_pass_is_the_paper_matcher_s_and_leaves_a_clear_peak_alone(cnn):
+    verified = make_matcher("cnn_mobilenet_v2_verified")
+    first_pass = make_matcher("cnn_mobilenet_v2_verified", verification=None)
+    assert verified.name == "cnn_mobilenet_v2_verified" and not verified.estimates_scale  # one scale: sigma is 1
+    for seed in (4, 5):
+        image = textured_scene(seed)
+        images, template = torch.from_numpy(image)[None], torch.from_numpy(image[101:133, 150:182].copy())[None]
+        expected = cnn.match_batch(images, cnn.prepare(template))
+        torch.testing.assert_close(first_pass.match_batch(images, first_pass.prepare(template)), expected, atol=1e-4, rtol=0)
+        torch.testing.assert_close(verified.match_batch(images, verified.prepare(template)), expected, atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("seed, shift", [(2, 0), (7, 2)])
+def test_verified_cnn_finds_the_exact_copy_where_the_paper_matcher_takes_the_blurred_one(cnn, seed, shift):
+    """On these scenes; on others of ``look_alike_scene`` the 2x crops pick the blurred copy instead
+    (the benchmark frames decide: docs/design.md, "A verified single layer")."""
+    image, template, (x, y) = look_alike_scene(seed, shift)
+    image, template = torch.from_numpy(image)[None], torch.from_numpy(template)[None]
+    coarse = cnn.match_batch(image, cnn.prepare(template))[0]
+    assert abs(coarse[0] - 166) < 2 and abs(coarse[1] - 186) < 2  # the blurred copy's centre
+    verified = make_matcher("cnn_mobilenet_v2_verified")
+    found = verified.match_batch(image, verified.prepare(template))[0]
+    assert abs(found[0] - x) < 1 and abs(found[1] - y) < 1
+
+
+def test_a_verified_cnn_needs_a_backbone_with_a_fixed_layer():
+    from pipeline.perception.hierarchical import verified_single_layer
+
+    with pytest.raises(ValueError, match="layer depends on the template size"):
+        verified_single_layer("vgg16")
+    with pytest.raises(ValueError, match="unknown matcher 'cnn_vgg16_verified'"):
+        make_matcher("cnn_vgg16_verified")
+
+
 def test_hncc_refuses_bad_settings():
     with pytest.raises(ValueError, match="one non-negative weight per tap"):
         HierarchicalNCCMatcher(MultiTapExtractor(torchvision.models.mobilenet_v2().features, ("0",), (0,) * 3,
@@ -367,8 +401,8 @@ def test_template_count_must_match_the_images(cnn):
 def test_unknown_matcher_name_lists_the_choices():
     with pytest.raises(ValueError, match="cnn_mobilenet_v2"):
         make_matcher("cnn_resnet")
-    assert set(MATCHER_NAMES) == {"sift", "orb", "pixel_ncc", "cnn_mobilenet_v2", "cnn_vgg16", "hncc_mobilenet_v2",
-                                  "hncc_vgg16"}
+    assert set(MATCHER_NAMES) == {"sift", "orb", "pixel_ncc", "cnn_mobilenet_v2", "cnn_vgg16", "cnn_mobilenet_v2_verified",
+                                  "hncc_mobilenet_v2", "hncc_vgg16"}
 
 
 # ---------------------------------------------------------------- classical baselines

@@ -3,7 +3,8 @@
 Every matcher offers ``match(image, template) -> (x, y, score)`` in pixels of ``image`` and the
 batched ``match_batch(images, templates) -> (B, 3)`` tensor; see ``base`` for the conventions.
 ``make_matcher(name)`` builds one by name: ``cnn_<backbone>`` (deep-feature NCC, the paper's
-method, one layer), ``hncc_<backbone>`` (hierarchical: NCC fused over several depths and searched
+method, one layer), ``cnn_<backbone>_verified`` (the same, ambiguous peaks matched again at twice
+the resolution), ``hncc_<backbone>`` (hierarchical: NCC fused over several depths and searched
 over template scales, with a scale estimate) or a baseline ``sift``, ``orb``, ``pixel_ncc``.
 """
 
@@ -13,12 +14,14 @@ from pipeline.perception.backbones import BACKBONES
 from pipeline.perception.base import TemplateMatcher
 from pipeline.perception.classical import KeypointMatcher, PixelNCCMatcher
 from pipeline.perception.deep_ncc import DeepNCCMatcher
-from pipeline.perception.hierarchical import HIERARCHIES, HierarchicalNCCMatcher, Verification
+from pipeline.perception.hierarchical import (HIERARCHIES, SINGLE_LAYER_VERIFICATION, VERIFIED_BACKBONES,
+                                               HierarchicalNCCMatcher, Verification, verified_single_layer)
 
 DEFAULT_MATCHER = "cnn_mobilenet_v2"
 SCALE_MATCHER = "hncc_mobilenet_v2"
 """The matcher used where the state needs the scale error (3-axis actions): it estimates scale."""
-MATCHER_NAMES = ("sift", "orb", "pixel_ncc", *(f"cnn_{b}" for b in BACKBONES), *(f"hncc_{b}" for b in HIERARCHIES))
+MATCHER_NAMES = ("sift", "orb", "pixel_ncc", *(f"cnn_{b}" for b in BACKBONES), *(f"cnn_{b}_verified" for b in VERIFIED_BACKBONES),
+                 *(f"hncc_{b}" for b in HIERARCHIES))
 MatcherName = Literal[MATCHER_NAMES]
 """A matcher name, as a type (command lines list the choices)."""
 
@@ -27,9 +30,12 @@ def matcher_settings(name: str) -> dict:
     """What the output of matcher ``name`` depends on besides its name, for datasets and runs to
     record: an ``hncc_*`` matcher's taps (``"hncc_taps": "1,4.conv.0,7.conv.0"``) and its default
     verification of ambiguous peaks (``"hncc_verification"``, ``Verification.setting``), which changed
-    under the same name; ``{}`` for the other matchers."""
+    under the same name; a ``cnn_*_verified`` matcher's verification (``"verification"``); ``{}`` for
+    the other matchers."""
     if name.startswith("hncc_") and name[5:] in HIERARCHIES:
         return {"hncc_taps": ",".join(HIERARCHIES[name[5:]].taps), "hncc_verification": Verification().setting()}
+    if name.endswith("_verified") and name.startswith("cnn_"):
+        return {"verification": SINGLE_LAYER_VERIFICATION.setting()}
     return {}
 
 
@@ -40,6 +46,8 @@ def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
         return KeypointMatcher(name)
     if name == "pixel_ncc":
         return PixelNCCMatcher()
+    if name.startswith("cnn_") and name.endswith("_verified") and name[4:-9] in VERIFIED_BACKBONES:
+        return verified_single_layer(name[4:-9], **deep_kwargs)
     if name.startswith("cnn_") and name[4:] in BACKBONES:
         return DeepNCCMatcher(name[4:], **deep_kwargs)
     if name.startswith("hncc_") and name[5:] in HIERARCHIES:
