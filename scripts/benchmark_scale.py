@@ -15,8 +15,9 @@ scenes whose e_s has the right sign (what servoing the height on e_s needs); the
 changes sign within +-1 cm of the goal height (a height servo on e_s then stops within 1 cm,
 ``HEIGHT_TOL``); ms per estimate (the matcher's own time excluded for the registration). Writes
 e_s_vs_height.png (median and 10-90 % band against the height), registration_views.png (what the
-registration compared in the first scene at three heights: the wrist window, the goal window resampled
-by the chosen sigma, NCC against log sigma), results.json and config.json to --out. Last line: JSON ``{"sources": {NAME: {...}}}``.
+registration compared in the first scene at three heights: the wrist window, the goal window
+resampled by the chosen sigma, NCC against log sigma), results.json and config.json to --out.
+Last line: JSON ``{"sources": {NAME: {...}}}``.
 """
 
 import json

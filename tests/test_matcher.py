@@ -320,6 +320,7 @@ def test_a_verified_cnn_needs_a_backbone_with_a_fixed_layer():
         verified_single_layer("vgg16")
     with pytest.raises(ValueError, match="unknown matcher 'cnn_vgg16_verified'"):
         make_matcher("cnn_vgg16_verified")
+    assert type(make_matcher("cnn_mobilenet_v2")) is DeepNCCMatcher  # the default task's matcher is not verified
 
 
 def test_hncc_refuses_bad_settings():

@@ -18,10 +18,12 @@ from pipeline.perception.hierarchical import (HIERARCHIES, SINGLE_LAYER_VERIFICA
                                                HierarchicalNCCMatcher, Verification, verified_single_layer)
 
 DEFAULT_MATCHER = "cnn_mobilenet_v2"
+VERIFIED = "_verified"
+"""Suffix of ``cnn_<backbone>_verified``, the paper's matcher with its ambiguous peaks verified."""
 SCALE_MATCHER = "hncc_mobilenet_v2"
 """The matcher used where the state needs the scale error (3-axis actions): it estimates scale."""
-MATCHER_NAMES = ("sift", "orb", "pixel_ncc", *(f"cnn_{b}" for b in BACKBONES), *(f"cnn_{b}_verified" for b in VERIFIED_BACKBONES),
-                 *(f"hncc_{b}" for b in HIERARCHIES))
+MATCHER_NAMES = ("sift", "orb", "pixel_ncc", *(f"cnn_{b}" for b in BACKBONES),
+                 *(f"cnn_{b}{VERIFIED}" for b in VERIFIED_BACKBONES), *(f"hncc_{b}" for b in HIERARCHIES))
 MatcherName = Literal[MATCHER_NAMES]
 """A matcher name, as a type (command lines list the choices)."""
 
@@ -34,7 +36,7 @@ def matcher_settings(name: str) -> dict:
     the other matchers."""
     if name.startswith("hncc_") and name[5:] in HIERARCHIES:
         return {"hncc_taps": ",".join(HIERARCHIES[name[5:]].taps), "hncc_verification": Verification().setting()}
-    if name.endswith("_verified") and name.startswith("cnn_"):
+    if name.startswith("cnn_") and name.endswith(VERIFIED):
         return {"verification": SINGLE_LAYER_VERIFICATION.setting()}
     return {}
 
@@ -46,8 +48,9 @@ def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
         return KeypointMatcher(name)
     if name == "pixel_ncc":
         return PixelNCCMatcher()
-    if name.startswith("cnn_") and name.endswith("_verified") and name[4:-9] in VERIFIED_BACKBONES:
-        return verified_single_layer(name[4:-9], **deep_kwargs)
+    backbone = name.removeprefix("cnn_").removesuffix(VERIFIED)
+    if name == f"cnn_{backbone}{VERIFIED}" and backbone in VERIFIED_BACKBONES:
+        return verified_single_layer(backbone, **deep_kwargs)
     if name.startswith("cnn_") and name[4:] in BACKBONES:
         return DeepNCCMatcher(name[4:], **deep_kwargs)
     if name.startswith("hncc_") and name[5:] in HIERARCHIES:
