@@ -32,7 +32,7 @@ from tqdm import tqdm  # noqa: E402
 from pipeline.data import DemoWriter, check_dataset, default_state_names  # noqa: E402
 from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
 from pipeline.distributed import WorkerDied, with_ray_default  # noqa: E402
-from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, relocalise_problem  # noqa: E402
+from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, relocalise_problem, scale_matcher_problem  # noqa: E402
 
 DEFAULT_NAME = "ur5e_servo_demos"
 
@@ -64,12 +64,14 @@ class CollectArgs:
 def parse_args(argv=None) -> CollectArgs:
     args = tyro.cli(CollectArgs, args=with_ray_default(sys.argv[1:] if argv is None else argv), description=__doc__)
     relocalise = relocalise_problem(args.data.num_axes, DEFAULT_SCALE_SOURCE, args.data.relocalise)
+    matcher = scale_matcher_problem(args.data.num_axes, args.data.matcher)
     problems = [message for failed, message in (
         (args.episodes < 1, "--episodes must be >= 1"),
         (args.num_envs < 1, "--num-envs must be >= 1"),
         (args.data.noise < 0, "--noise must be >= 0"),
         (args.resume and args.overwrite, "--resume and --overwrite exclude each other"),
         (relocalise is not None, f"--variant {args.data.variant} --relocalise {args.data.relocalise}: {relocalise}"),
+        (matcher is not None, f"--variant {args.data.variant} --matcher {args.data.matcher}: {matcher}"),
     ) if failed]
     if problems:
         sys.exit("collect_demos: " + "; ".join(problems))

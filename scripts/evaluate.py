@@ -39,7 +39,8 @@ from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_t
                                  evaluate, evaluate_on_ray, final_error_comparison, final_error_table,
                                  make_controller, markdown_table, save_action_picture)
 from pipeline.perception import MatcherName  # noqa: E402
-from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, SCALE_SOURCES, relocalise_problem  # noqa: E402
+from pipeline.perception.servo_state import (DEFAULT_SCALE_SOURCE, SCALE_SOURCES, relocalise_problem,  # noqa: E402
+                                             scale_matcher_problem)
 from pipeline.distributed import with_ray_default  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
 from pipeline.viz import pick_frames, save_psi_plot, save_servo_strip  # noqa: E402
@@ -116,6 +117,9 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     relocalise = relocalise_problem(variant_action_dim(args.variant), args.scale_source, args.relocalise)
     if relocalise:
         sys.exit(f"evaluate: --variant {args.variant} --relocalise {args.relocalise}: {relocalise}")
+    matcher = scale_matcher_problem(variant_action_dim(args.variant), args.matcher)
+    if matcher:
+        sys.exit(f"evaluate: --variant {args.variant} --matcher {args.matcher}: {matcher}")
     labels = (list(checkpoints) if "checkpoint" in controllers else [])
     labels += [f"{label}+trim" for label in labels] if args.trim else []
     labels += [c for c in controllers if c != "checkpoint"]

@@ -28,7 +28,7 @@ import tyro  # noqa: E402
 
 from tasks.visual_servo import UNCALIBRATED_VARIANTS, variant_action_dim  # noqa: E402
 
-from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, relocalise_problem  # noqa: E402
+from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, relocalise_problem, scale_matcher_problem  # noqa: E402
 
 from pipeline.rl.train import (CHECKPOINT, CheckpointError, DemoSettingsError, ResumeMismatchError,  # noqa: E402
                                 TrainConfig, shadowed_sac_options, train)
@@ -51,6 +51,7 @@ def parse_args(argv=None) -> TrainConfig:
     out = args.out
     shadowed = shadowed_sac_options(args.sac) if args.bc_warmstart else []
     relocalise = relocalise_problem(variant_action_dim(args.variant), DEFAULT_SCALE_SOURCE, args.relocalise)
+    matcher = scale_matcher_problem(variant_action_dim(args.variant), args.matcher)
     problems = [message for failed, message in (
         (args.online_episodes < 0, "--online-episodes must be >= 0"),
         (args.num_envs < 1, "--num-envs must be >= 1"),
@@ -68,6 +69,7 @@ def parse_args(argv=None) -> TrainConfig:
          f"--sac.image-rotation-augment assumes a calibrated camera, and --variant {args.variant} hides its mount: "
          "use --sac.mount-rotation-augment"),
         (relocalise is not None, f"--variant {args.variant} --relocalise {args.relocalise}: {relocalise}"),
+        (matcher is not None, f"--variant {args.variant} --matcher {args.matcher}: {matcher}"),
         (args.bc_warmstart and (args.demos is None or not (args.demos / "meta" / "info.json").is_file()),
          f"--demos {args.demos} is not a LeRobot dataset; record one with scripts/collect_demos.py"),
     ) if failed]

@@ -252,6 +252,24 @@ def test_every_script_refuses_relocalisation_where_there_is_no_goal_registration
     assert not out.exists()
 
 
+def test_every_script_refuses_a_matcher_without_a_scale_estimate_on_a_three_axis_variant_in_one_line(tmp_path):
+    import collect_demos
+    import evaluate
+    import train_sac
+
+    out = tmp_path / "out"
+    for parse, extra in ((evaluate.parse_args, ["--controllers", "ibvs", "--out", str(out)]),
+                         (train_sac.parse_args, ["--out", str(out)]),
+                         (collect_demos.parse_args, ["--root", str(out)])):
+        for matcher in ("cnn_mobilenet_v2", "cnn_mobilenet_v2_verified", "pixel_ncc"):
+            with pytest.raises(SystemExit, match=f"--variant realistic --matcher {matcher}: .*estimates scale.*"
+                                                 f"leave --matcher out"):
+                parse(["--variant", "realistic", "--matcher", matcher, *extra])
+        parse(["--variant", "realistic", "--matcher", "hncc_mobilenet_v2", *extra])
+        parse(["--variant", "default", "--matcher", "cnn_mobilenet_v2_verified", *extra])  # 2-axis: any matcher
+    assert not out.exists()
+
+
 def test_summaries_count_relocalised_steps_only_where_relocalisation_ran():
     from pipeline.rollout import Episode, summarize
 

@@ -142,3 +142,5 @@ def test_ibvs_drives_the_height_from_the_scale_error(hncc):
 def test_three_axis_state_needs_a_scale_estimating_matcher():
     with pytest.raises(ValueError, match="estimates scale"):
         ServoStateWrapper(DiscWorld(action_dim=3), matcher=make_matcher("pixel_ncc"))
+    with pytest.raises(ValueError, match="'hncc_mobilenet_v2' does not"):  # one template scale: sigma is always 1
+        ServoStateWrapper(DiscWorld(action_dim=3), matcher=make_matcher("hncc_mobilenet_v2", scales=(1.0,)))

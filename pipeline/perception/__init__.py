@@ -24,6 +24,8 @@ SCALE_MATCHER = "hncc_mobilenet_v2"
 """The matcher used where the state needs the scale error (3-axis actions): it estimates scale."""
 MATCHER_NAMES = ("sift", "orb", "pixel_ncc", *(f"cnn_{b}" for b in BACKBONES),
                  *(f"cnn_{b}{VERIFIED}" for b in VERIFIED_BACKBONES), *(f"hncc_{b}" for b in HIERARCHIES))
+SCALE_MATCHERS = tuple(name for name in MATCHER_NAMES if name.startswith("hncc_"))
+"""The matchers that estimate scale (with their default template scales), as a 3-axis state needs."""
 MatcherName = Literal[MATCHER_NAMES]
 """A matcher name, as a type (command lines list the choices)."""
 
@@ -58,5 +60,5 @@ def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
     raise ValueError(f"unknown matcher {name!r}; choose from {MATCHER_NAMES}")
 
 
-__all__ = ["DEFAULT_MATCHER", "MATCHER_NAMES", "SCALE_MATCHER", "MatcherName", "DeepNCCMatcher", "HierarchicalNCCMatcher",
+__all__ = ["DEFAULT_MATCHER", "MATCHER_NAMES", "SCALE_MATCHER", "SCALE_MATCHERS", "MatcherName", "DeepNCCMatcher", "HierarchicalNCCMatcher",
            "KeypointMatcher", "PixelNCCMatcher", "TemplateMatcher", "make_matcher", "matcher_settings"]

@@ -52,7 +52,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from pipeline.perception import DEFAULT_MATCHER, TemplateMatcher, make_matcher
+from pipeline.perception import DEFAULT_MATCHER, SCALE_MATCHER, SCALE_MATCHERS, TemplateMatcher, make_matcher
 from pipeline.perception.goal_registration import GoalRegistration
 
 HALF_IMAGE_PX = 128.0
@@ -74,6 +74,18 @@ def default_relocalise(action_dim: int, scale_source: str = DEFAULT_SCALE_SOURCE
     """Places checked by relocalisation unless told otherwise: ``RELOCALISE_PLACES`` for 3-axis
     states whose e_s comes from the goal registration, else 0 (off; it needs the registration)."""
     return RELOCALISE_PLACES if action_dim == SCALE_ACTION_DIM and scale_source == "goal_registration" else 0
+
+
+def scale_matcher_problem(action_dim: int, matcher: str | None, estimates_scale: bool | None = None) -> str | None:
+    """Why matcher ``matcher`` (a name; None: the variant's default, which fits) cannot give the state
+    of an ``action_dim``-axis action, or None where it can. ``estimates_scale``: whether it estimates
+    scale (None: judged by name, ``SCALE_MATCHERS``)."""
+    if action_dim != SCALE_ACTION_DIM or matcher is None:
+        return None
+    if (matcher in SCALE_MATCHERS) if estimates_scale is None else estimates_scale:
+        return None
+    return (f"a {SCALE_ACTION_DIM}-axis action (v_z) puts the scale error in the state, which needs a matcher that "
+            f"estimates scale {SCALE_MATCHERS}; {matcher!r} does not: leave --matcher out (default {SCALE_MATCHER!r})")
 
 
 def relocalise_problem(action_dim: int, scale_source: str, relocalise: int | None) -> str | None:
@@ -144,10 +156,9 @@ class ServoStateWrapper(gym.Wrapper):
         self.e_thresh, self.fail_return = task.E_THRESH, task.FAIL_RETURN
         self.action_dim = task.single_action_space.shape[0]
         self.with_scale = self.action_dim == SCALE_ACTION_DIM
-        if self.with_scale and not self.matcher.estimates_scale:
-            raise ValueError(f"a {SCALE_ACTION_DIM}-axis action (v_z) puts the scale error in the state, which needs "
-                             f"a matcher that estimates scale (e.g. 'hncc_mobilenet_v2'); {self.matcher.name!r} "
-                             f"does not")
+        problem = scale_matcher_problem(self.action_dim, self.matcher.name, self.matcher.estimates_scale)
+        if problem:
+            raise ValueError(problem)
         low = np.array([-2.0, -2.0, -1.0] + [-1.0] * self.with_scale + [-1.0] * self.action_dim, dtype=np.float32)
         low = np.tile(low, history + 1)
         self.single_state_space = gym.spaces.Box(low, -low, dtype=np.float32)
