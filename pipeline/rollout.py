@@ -63,6 +63,8 @@ class Episode:
     px_errors: list = field(default_factory=list)
     """Servo env, every episode: ||true error|| (px) after each step."""
     template: np.ndarray | None = None
+    goal_image: np.ndarray | None = None
+    """With ``record``: the goal image (H, W, 3) uint8 at reset, where the task has one."""
     final_obs: dict | None = None
     """With ``keep_final_obs``: this env's last observation (leading dim 1, copied)."""
     camera_mount: np.ndarray | None = None
@@ -149,6 +151,8 @@ def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[S
             if record is True or (record and seed in record):
                 recording.add(i)
                 episode.template = obs["extra"]["template"][i].cpu().numpy()
+                if "goal_image" in obs["extra"]:
+                    episode.goal_image = obs["extra"]["goal_image"][i].cpu().numpy()
                 _record(episode, obs, i)
         if hasattr(policy, "reset"):
             policy.reset(indices, starting)

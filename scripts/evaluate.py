@@ -14,7 +14,9 @@ tables), episodes.csv (one row per controller and episode), a servoing strip per
 (first episode, the matcher's peak marked; cyan where relocalisation moved it, with its first such
 frame included) and an action trace per controller (actions_NAME.png:
 its first failed episode, else the first; per axis its action beside the IBVS law's on the same
-matcher state, and the true pixel error) to --out; prints one JSON line per controller, one
+matcher state, and the true pixel error) to --out, and on 3-axis variants with the goal
+registration registration_NAME.png (what the registration compared at the first episode's first,
+first relocalised and last steps); prints one JSON line per controller, one
 with the final-error comparison, the last line being all summaries together. With ``--by-psi``
 (uncalibrated variants) the episodes are also binned by the camera mount's |psi| (30 deg bins):
 by_psi.json, by_psi.md and by_psi.png (success rate and median steps to threshold against |psi|),
@@ -38,12 +40,13 @@ import tyro  # noqa: E402
 from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_table, controller_factory,  # noqa: E402
                                  evaluate, evaluate_on_ray, final_error_comparison, final_error_table,
                                  make_controller, markdown_table, save_action_picture)
-from pipeline.perception import MatcherName  # noqa: E402
-from pipeline.perception.servo_state import (DEFAULT_SCALE_SOURCE, SCALE_SOURCES, relocalise_problem,  # noqa: E402
-                                             scale_matcher_problem)
+from pipeline.perception import MatcherName, make_matcher  # noqa: E402
+from pipeline.perception.goal_registration import GoalRegistration  # noqa: E402
+from pipeline.perception.servo_state import (DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, SCALE_SOURCES,  # noqa: E402
+                                             relocalise_problem, scale_matcher_problem)
 from pipeline.distributed import with_ray_default  # noqa: E402
-from pipeline.servo_env import make_servo_env  # noqa: E402
-from pipeline.viz import pick_frames, save_psi_plot, save_servo_strip  # noqa: E402
+from pipeline.servo_env import default_matcher, make_servo_env  # noqa: E402
+from pipeline.viz import pick_frames, save_psi_plot, save_registration_views, save_servo_strip  # noqa: E402
 from tasks import Variant  # noqa: E402
 from tasks.visual_servo import CONTROL_MODES, UNCALIBRATED_VARIANTS, variant_action_dim  # noqa: E402
 from tasks.ur5e import WRIST_CAMERA_SIZE  # noqa: E402
@@ -130,6 +133,28 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     return args, checkpoints, controllers
 
 
+def save_registration_picture(path: Path, episode, matcher: str) -> Path | None:
+    """What the goal registration compared at the recorded ``episode``'s first step, its first
+    relocalised one and its last (``viz.save_registration_views``), about the matches the state used
+    and the goal image's match by ``matcher``; None where the episode has no goal image or no window fits."""
+    if episode.goal_image is None:
+        return None
+    matcher = make_matcher(matcher)
+    goal = torch.from_numpy(episode.goal_image)[None]
+    goal_centre = matcher.match_batch(goal, matcher.prepare(torch.from_numpy(episode.template)[None]))[0, :2]
+    registration = GoalRegistration()
+    prepared = registration.prepare(goal)[0]
+    moved = [i for i, relocalised in enumerate(episode.relocalised) if relocalised]
+    views = []
+    for i in sorted({0, *moved[:1], len(episode.images) - 1}):
+        curve = registration.curve(torch.from_numpy(episode.images[i]), prepared,
+                                   torch.from_numpy(episode.matched_px[i]), goal_centre)
+        if curve is not None:
+            views.append((f"step {i}" + (" reloc." if i in moved else ""), curve, None))
+    return save_registration_views(path, views, title=f"seed {episode.seed}: the wrist image registered on the goal "
+                                                      f"image about the match") if views else None
+
+
 def main(argv=None) -> dict:
     args, checkpoints, controllers = parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -173,6 +198,9 @@ def main(argv=None) -> dict:
                              relocalised=[first.relocalised[i] for i in idx] if first.relocalised else None,
                              title=f"{name}, seed {first.seed}")
             save_action_picture(args.out / f"actions_{name}.png", name, episodes, args.ibvs_gain)
+            if args.scale_source == "goal_registration" and variant_action_dim(args.variant) == SCALE_ACTION_DIM:
+                save_registration_picture(args.out / f"registration_{name}.png", first,
+                                          args.matcher or default_matcher(args.variant))
             print(json.dumps({"controller": name, **summary}))
     finally:
         if env is not None:

@@ -270,6 +270,17 @@ def test_every_script_refuses_a_matcher_without_a_scale_estimate_on_a_three_axis
     assert not out.exists()
 
 
+def test_evaluate_draws_what_the_registration_compared_on_three_axis_variants_only(tmp_path):
+    import evaluate
+
+    evaluate.main(["--variant", "realistic", "--controllers", "ibvs", "--episodes", "1", "--seed-offset", "1000007",
+                   "--threads", "1", "--out", str(tmp_path / "realistic")])
+    assert (tmp_path / "realistic" / "registration_ibvs.png").stat().st_size > 0
+    evaluate.main(["--controllers", "ibvs", "--episodes", "1", "--threads", "1", "--out", str(tmp_path / "default")])
+    assert (tmp_path / "default" / "strip_ibvs.png").is_file()
+    assert not (tmp_path / "default" / "registration_ibvs.png").exists()  # a 2-axis state registers nothing
+
+
 def test_summaries_count_relocalised_steps_only_where_relocalisation_ran():
     from pipeline.rollout import Episode, summarize
 
