@@ -51,6 +51,9 @@ class Episode:
     matched_px: list = field(default_factory=list)
     """With ``record``: matcher peak (x, y) in pixels per recorded image (servo env only)."""
     scores: list = field(default_factory=list)
+    height_errors: list = field(default_factory=list)
+    """With ``record``, where the task reports it (``extra["height_error"]``, realistic scenes): camera z
+    - goal z (m) per recorded image."""
     relocalised: list = field(default_factory=list)
     """With ``record`` and relocalisation on: per recorded image, whether its match is a relocalised place."""
     relocalised_steps: int | None = None
@@ -111,6 +114,8 @@ def _record(episode: Episode, obs: dict, i: int):
         episode.scores.append(float(obs["state"][i, 2]))
     if "relocalised" in obs:
         episode.relocalised.append(bool(obs["relocalised"][i]))
+    if "height_error" in obs["extra"]:
+        episode.height_errors.append(float(obs["extra"]["height_error"][i]))
 
 
 def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[Step], None] | None = None,

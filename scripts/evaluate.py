@@ -49,7 +49,7 @@ from pipeline.servo_env import default_matcher, make_servo_env  # noqa: E402
 from pipeline.viz import pick_frames, save_psi_plot, save_registration_views, save_servo_strip  # noqa: E402
 from tasks import Variant  # noqa: E402
 from tasks.visual_servo import CONTROL_MODES, UNCALIBRATED_VARIANTS, variant_action_dim  # noqa: E402
-from tasks.ur5e import WRIST_CAMERA_SIZE  # noqa: E402
+from tasks.ur5e import HOME_CAMERA_HEIGHT, WRIST_CAMERA_SIZE  # noqa: E402
 
 
 @dataclass
@@ -149,8 +149,11 @@ def save_registration_picture(path: Path, episode, matcher: str) -> Path | None:
     for i in sorted({0, *moved[:1], len(episode.images) - 1}):
         curve = registration.curve(torch.from_numpy(episode.images[i]), prepared,
                                    torch.from_numpy(episode.matched_px[i]), goal_centre)
+        # the table plane's true log sigma, log(h* / h), where the episode recorded its height error
+        truth = float(np.log(HOME_CAMERA_HEIGHT / (HOME_CAMERA_HEIGHT + episode.height_errors[i]))) \
+            if episode.height_errors else None
         if curve is not None:
-            views.append((f"step {i}" + (" reloc." if i in moved else ""), curve, None))
+            views.append((f"step {i}" + (" reloc." if i in moved else ""), curve, truth))
     return save_registration_views(path, views, title=f"seed {episode.seed}: the wrist image registered on the goal "
                                                       f"image about the match") if views else None
 
