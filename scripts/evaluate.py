@@ -40,7 +40,7 @@ import tyro  # noqa: E402
 from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_table, controller_factory,  # noqa: E402
                                  evaluate, evaluate_on_ray, final_error_comparison, final_error_table,
                                  make_controller, markdown_table, save_action_picture)
-from pipeline.perception import MatcherName, make_matcher  # noqa: E402
+from pipeline.perception import MatcherName, TemplateMatcher, make_matcher  # noqa: E402
 from pipeline.perception.goal_registration import GoalRegistration  # noqa: E402
 from pipeline.perception.servo_state import (DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, SCALE_SOURCES,  # noqa: E402
                                              relocalise_problem, scale_matcher_problem)
@@ -133,13 +133,13 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     return args, checkpoints, controllers
 
 
-def save_registration_picture(path: Path, episode, matcher: str) -> Path | None:
+def save_registration_picture(path: Path, episode, matcher: TemplateMatcher) -> Path | None:
     """What the goal registration compared at the recorded ``episode``'s first step, its first
     relocalised one and its last (``viz.save_registration_views``), about the matches the state used
-    and the goal image's match by ``matcher``; None where the episode has no goal image or no window fits."""
+    and the goal image's match by ``matcher`` (the state's); None where the episode has no goal image
+    or no window fits."""
     if episode.goal_image is None:
         return None
-    matcher = make_matcher(matcher)
     goal = torch.from_numpy(episode.goal_image)[None]
     goal_centre = matcher.match_batch(goal, matcher.prepare(torch.from_numpy(episode.template)[None]))[0, :2]
     registration = GoalRegistration()
@@ -173,6 +173,9 @@ def main(argv=None) -> dict:
     else:
         env = make_env(num_envs=args.num_envs)
     results, episodes_by_name = {}, {}
+    # the state's matcher again, once per run, for the registration pictures (3-axis, goal registration)
+    pictured = args.scale_source == "goal_registration" and variant_action_dim(args.variant) == SCALE_ACTION_DIM
+    picture_matcher = make_matcher(args.matcher or default_matcher(args.variant)) if pictured else None
     try:
         runs = [(label, "checkpoint", path, False) for label, path in checkpoints.items()
                 if "checkpoint" in controllers]
@@ -201,9 +204,8 @@ def main(argv=None) -> dict:
                              relocalised=[first.relocalised[i] for i in idx] if first.relocalised else None,
                              title=f"{name}, seed {first.seed}")
             save_action_picture(args.out / f"actions_{name}.png", name, episodes, args.ibvs_gain)
-            if args.scale_source == "goal_registration" and variant_action_dim(args.variant) == SCALE_ACTION_DIM:
-                save_registration_picture(args.out / f"registration_{name}.png", first,
-                                          args.matcher or default_matcher(args.variant))
+            if picture_matcher is not None:
+                save_registration_picture(args.out / f"registration_{name}.png", first, picture_matcher)
             print(json.dumps({"controller": name, **summary}))
     finally:
         if env is not None:

@@ -80,9 +80,8 @@ def scale_matcher_problem(action_dim: int, matcher: str | None, estimates_scale:
     """Why matcher ``matcher`` (a name; None: the variant's default, which fits) cannot give the state
     of an ``action_dim``-axis action, or None where it can. ``estimates_scale``: whether it estimates
     scale (None: judged by name, ``SCALE_MATCHERS``)."""
-    if action_dim != SCALE_ACTION_DIM or matcher is None:
-        return None
-    if (matcher in SCALE_MATCHERS) if estimates_scale is None else estimates_scale:
+    fits = matcher in SCALE_MATCHERS if estimates_scale is None else estimates_scale
+    if action_dim != SCALE_ACTION_DIM or matcher is None or fits:
         return None
     return (f"a {SCALE_ACTION_DIM}-axis action (v_z) puts the scale error in the state, which needs a matcher that "
             f"estimates scale {SCALE_MATCHERS}; {matcher!r} does not: leave --matcher out (default {SCALE_MATCHER!r})")
