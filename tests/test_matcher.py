@@ -323,6 +323,53 @@ def test_a_verified_cnn_needs_a_backbone_with_a_fixed_layer():
     assert type(make_matcher("cnn_mobilenet_v2")) is DeepNCCMatcher  # the default task's matcher is not verified
 
 
+def half_hidden_scene(seed: int, side: str) -> tuple[np.ndarray, np.ndarray]:
+    """``look_alike_scene``'s layout (no shift) with the exact copy's ``side`` half ("left" or "top")
+    covered by another texture and the look-alike blurred by 3 px: (image, template); the exact
+    copy's centre is (59, 57) px, the look-alike's (166, 186)."""
+    image = textured_scene(seed)
+    template = textured_scene(100 + seed)[60:92, 60:92].copy()
+    image[41:73, 43:75] = template
+    cover = textured_scene(200 + seed)[10:42, 10:42]
+    if side == "left":
+        image[41:73, 43:59] = cover[:, :16]
+    else:
+        image[41:57, 43:75] = cover[:16]
+    image[170:202, 150:182] = cv2.GaussianBlur(template, (0, 0), 3.0)
+    return image, template
+
+
+@pytest.mark.parametrize("seed, side", [(2, "left"), (4, "top"), (6, "left")])
+def test_hncc_halves_finds_a_half_hidden_target_where_the_whole_template_takes_a_look_alike(hncc, seed, side):
+    """On these scenes; on others of ``half_hidden_scene`` both find the target, or both lose it. The
+    cover still shifts the deep taps' peak a little (up to 2.3 px here): their cells see past the half."""
+    image, template = half_hidden_scene(seed, side)
+    x, y, _ = hncc.match(image, template)
+    assert abs(x - 59) > 50  # the whole template scores the blurred look-alike (or the table) higher
+    halves = make_matcher("hncc_mobilenet_v2_halves")
+    x, y, _ = halves.match(image, template)
+    assert abs(x - 59) < 3 and abs(y - 57) < 3
+
+
+def test_hncc_halves_finds_whole_targets_and_their_scale():
+    from pipeline.perception.hierarchical import template_parts
+
+    halves = make_matcher("hncc_mobilenet_v2_halves")
+    assert halves.name == "hncc_mobilenet_v2_halves" and halves.estimates_scale
+    features = torch.zeros(1, 2, 5, 4)
+    assert [(tuple(part.shape[-2:]), offset) for part, offset in template_parts(features, "halves")] == [
+        ((2, 4), (0, 0)), ((3, 4), (2, 0)), ((5, 2), (0, 0)), ((5, 2), (0, 2))]
+    assert [offset for _, offset in template_parts(torch.zeros(1, 2, 1, 4), "halves")] == [(0, 0)]  # one row: whole
+    image = textured_scene(4)
+    for row, col in ((40, 40), (190, 23)):
+        x, y, score = halves.match(image, image[row:row + 32, col:col + 32].copy())
+        assert abs(x - (col + 16)) < 1 and abs(y - (row + 16)) < 1 and score > 0.7
+    image = textured_scene(17)
+    template = cv2.resize(image[100:139, 80:119], (32, 32), interpolation=cv2.INTER_AREA)  # shown 1.22x larger
+    x, y, _, sigma = halves.match_with_scale(torch.from_numpy(image)[None], torch.from_numpy(template)[None])[0].tolist()
+    assert abs(x - 99.5) < 2 and abs(y - 119.5) < 2 and abs(np.log(sigma / (39 / 32))) < 0.1
+
+
 def test_hncc_refuses_bad_settings():
     with pytest.raises(ValueError, match="one non-negative weight per tap"):
         HierarchicalNCCMatcher(MultiTapExtractor(torchvision.models.mobilenet_v2().features, ("0",), (0,) * 3,
@@ -331,6 +378,8 @@ def test_hncc_refuses_bad_settings():
         HierarchicalNCCMatcher("resnet18")
     with pytest.raises(ValueError, match="verification needs >= 2 candidates"):
         HierarchicalNCCMatcher(verification=Verification(candidates=1))
+    with pytest.raises(ValueError, match="parts must be one of"):
+        HierarchicalNCCMatcher(parts="quarters")
 
 
 @pytest.mark.gpu
@@ -403,7 +452,9 @@ def test_unknown_matcher_name_lists_the_choices():
     with pytest.raises(ValueError, match="cnn_mobilenet_v2"):
         make_matcher("cnn_resnet")
     assert set(MATCHER_NAMES) == {"sift", "orb", "pixel_ncc", "cnn_mobilenet_v2", "cnn_vgg16", "cnn_mobilenet_v2_verified",
-                                  "hncc_mobilenet_v2", "hncc_vgg16"}
+                                  "hncc_mobilenet_v2", "hncc_vgg16", "hncc_mobilenet_v2_halves", "hncc_vgg16_halves"}
+    with pytest.raises(ValueError, match="unknown matcher 'hncc_resnet_halves'"):
+        make_matcher("hncc_resnet_halves")
 
 
 # ---------------------------------------------------------------- classical baselines

@@ -5,7 +5,8 @@ batched ``match_batch(images, templates) -> (B, 3)`` tensor; see ``base`` for th
 ``make_matcher(name)`` builds one by name: ``cnn_<backbone>`` (deep-feature NCC, the paper's
 method, one layer), ``cnn_<backbone>_verified`` (the same, ambiguous peaks matched again at twice
 the resolution), ``hncc_<backbone>`` (hierarchical: NCC fused over several depths and searched
-over template scales, with a scale estimate) or a baseline ``sift``, ``orb``, ``pixel_ncc``.
+over template scales, with a scale estimate), ``hncc_<backbone>_halves`` (the same, each depth scoring
+the best of the template's four halves, for partly hidden targets) or a baseline ``sift``, ``orb``, ``pixel_ncc``.
 """
 
 from typing import Literal
@@ -20,10 +21,13 @@ from pipeline.perception.hierarchical import (HIERARCHIES, SINGLE_LAYER_VERIFICA
 DEFAULT_MATCHER = "cnn_mobilenet_v2"
 VERIFIED = "_verified"
 """Suffix of ``cnn_<backbone>_verified``, the paper's matcher with its ambiguous peaks verified."""
+HALVES = "_halves"
+"""Suffix of ``hncc_<backbone>_halves``, the hierarchical matcher scoring the template's best half."""
 SCALE_MATCHER = "hncc_mobilenet_v2"
 """The matcher used where the state needs the scale error (3-axis actions): it estimates scale."""
 MATCHER_NAMES = ("sift", "orb", "pixel_ncc", *(f"cnn_{b}" for b in BACKBONES),
-                 *(f"cnn_{b}{VERIFIED}" for b in VERIFIED_BACKBONES), *(f"hncc_{b}" for b in HIERARCHIES))
+                 *(f"cnn_{b}{VERIFIED}" for b in VERIFIED_BACKBONES), *(f"hncc_{b}" for b in HIERARCHIES),
+                 *(f"hncc_{b}{HALVES}" for b in HIERARCHIES))
 SCALE_MATCHERS = tuple(name for name in MATCHER_NAMES if name.startswith("hncc_"))
 """The matchers that estimate scale (with their default template scales), as a 3-axis state needs."""
 MatcherName = Literal[MATCHER_NAMES]
@@ -34,10 +38,11 @@ def matcher_settings(name: str) -> dict:
     """What the output of matcher ``name`` depends on besides its name, for datasets and runs to
     record: an ``hncc_*`` matcher's taps (``"hncc_taps": "1,4.conv.0,7.conv.0"``) and its default
     verification of ambiguous peaks (``"hncc_verification"``, ``Verification.setting``), which changed
-    under the same name; a ``cnn_*_verified`` matcher's verification (``"verification"``); ``{}`` for
-    the other matchers."""
-    if name.startswith("hncc_") and name[5:] in HIERARCHIES:
-        return {"hncc_taps": ",".join(HIERARCHIES[name[5:]].taps), "hncc_verification": Verification().setting()}
+    under the same name (``hncc_*_halves`` too: its halves are in its name); a ``cnn_*_verified``
+    matcher's verification (``"verification"``); ``{}`` for the other matchers."""
+    hierarchy = name.removeprefix("hncc_").removesuffix(HALVES)
+    if name in (f"hncc_{hierarchy}", f"hncc_{hierarchy}{HALVES}") and hierarchy in HIERARCHIES:
+        return {"hncc_taps": ",".join(HIERARCHIES[hierarchy].taps), "hncc_verification": Verification().setting()}
     if name.startswith("cnn_") and name.endswith(VERIFIED):
         return {"verification": SINGLE_LAYER_VERIFICATION.setting()}
     return {}
@@ -55,8 +60,11 @@ def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
         return verified_single_layer(backbone, **deep_kwargs)
     if name.startswith("cnn_") and name[4:] in BACKBONES:
         return DeepNCCMatcher(name[4:], **deep_kwargs)
-    if name.startswith("hncc_") and name[5:] in HIERARCHIES:
-        return HierarchicalNCCMatcher(name[5:], **deep_kwargs)
+    hierarchy = name.removeprefix("hncc_").removesuffix(HALVES)
+    if name == f"hncc_{hierarchy}{HALVES}" and hierarchy in HIERARCHIES:
+        return HierarchicalNCCMatcher(hierarchy, parts="halves", name=name, **deep_kwargs)
+    if name == f"hncc_{hierarchy}" and hierarchy in HIERARCHIES:
+        return HierarchicalNCCMatcher(hierarchy, **deep_kwargs)
     raise ValueError(f"unknown matcher {name!r}; choose from {MATCHER_NAMES}")
 
 

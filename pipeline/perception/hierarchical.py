@@ -14,6 +14,9 @@ with fourth-block layers): NCC (Eq. 1) is computed on several depths of one back
 - **Centring.** The shallow tap uses Eq. 1 (each window's channel means removed); deeper taps
   remove the image's channel means instead (``ncc.CENTRINGS``), which keeps how strongly each
   feature is present in a window - for deep features that is most of what they say.
+- **Parts** (``PARTS``). With ``"halves"`` each tap scores a place by the best NCC of the
+  template's four halves (top, bottom, left, right), each its own template, so a target that is at
+  least half visible still scores as itself where clutter or the image border hides the rest.
 - **Fusion.** Each tap's NCC map is resampled (bilinear) onto the grid of the finest tap and the
   maps are averaged with the tap weights, so the fused score is still in [-1, 1].
 - **Peak.** Per scale, the fused map's peak (parabolic sub-cell refinement) is the match at that
@@ -98,6 +101,24 @@ class Verification:
                 f"{self.separation_px},{self.centring}")
 
 
+PARTS = ("whole", "halves")
+"""What each tap correlates: ``"whole"``, the template; ``"halves"``, its top, bottom, left and right
+halves, each with its own NCC (Eq. 1 or the centred cosine over the half), the best of the four
+scoring the place. On the realistic scenes most misses are targets half hidden by a clutter object
+seen in perspective (docs/design.md, "Halves")."""
+
+
+def template_parts(features: torch.Tensor, parts: str) -> list[tuple[torch.Tensor, tuple[int, int]]]:
+    """(B, C, h, w) template features (cells) -> the parts that ``parts`` names, each with its offset
+    (rows, cols) in cells from the template's top-left cell. A side of one cell is not halved: such a
+    template stays whole."""
+    h, w = features.shape[-2:]
+    if parts == "whole" or min(h, w) < 2:
+        return [(features, (0, 0))]
+    return [(features[..., :h // 2, :], (0, 0)), (features[..., h // 2:, :], (h // 2, 0)),
+            (features[..., :w // 2], (0, 0)), (features[..., w // 2:], (0, w // 2))]
+
+
 DEFAULT_SCALES = tuple(round(2 ** (k / 4), 4) for k in range(-2, 3))
 """0.71, 0.84, 1, 1.19, 1.41: the realistic scenes' 0.7-1.4x in steps of 2^(1/4)."""
 
@@ -117,13 +138,17 @@ class PreparedTemplates:
 
     enlarge: factor applied to templates and images (1: none); taps: indices of the taps used;
     sizes: per scale, the scaled template's (h, w) in enlarged pixels; spectra: per used tap, the
-    features of the templates at every scale."""
+    features of the templates' parts (``PARTS``) at every scale, scale-major; cells: per used tap and
+    scale, the whole template's (h, w) in cells; offsets: per used tap and scale, each part's offset
+    in cells (``template_parts``)."""
     count: int
     template_hw: tuple[int, int]
     enlarge: float
     taps: tuple[int, ...]
     sizes: list[tuple[int, int]]
     spectra: list[TemplateSpectra] = field(repr=False)
+    cells: list[list[tuple[int, int]]] = field(repr=False)
+    offsets: list[list[list[tuple[int, int]]]] = field(repr=False)
     verifiers: list["PreparedTemplates"] = field(default_factory=list, repr=False)
     """Per template, itself prepared at the verification's resolution (empty: no verification)."""
 
@@ -135,13 +160,14 @@ class HierarchicalNCCMatcher(TemplateMatcher):
     def __init__(self, backbone: str | MultiTapExtractor = "mobilenet_v2", weights: tuple[float, ...] | None = None,
                  centrings: tuple[str, ...] | None = None, scales: tuple[float, ...] = DEFAULT_SCALES,
                  min_template_side: int = 32, verification: Verification | None = Verification(),
-                 device: str | torch.device = "cpu", download: bool = False, name: str | None = None):
+                 parts: str = "whole", device: str | torch.device = "cpu", download: bool = False,
+                 name: str | None = None):
         """backbone: a key of HIERARCHIES (its taps, weights, centrings) or a ready MultiTapExtractor;
         weights: fusion weight per tap (default: the hierarchy's, or equal); centrings: per tap,
         ``"window"`` (Eq. 1) or ``"image"`` (default: the hierarchy's, or all ``"window"``); scales:
         template resize factors; min_template_side: px below which templates and images are enlarged;
-        verification: how ambiguous peaks are verified (None: never); name: the matcher's name
-        (default ``hncc_<backbone>``)."""
+        verification: how ambiguous peaks are verified (None: never); parts: what each tap correlates
+        (``PARTS``); name: the matcher's name (default ``hncc_<backbone>``)."""
         if isinstance(backbone, str):
             if backbone not in HIERARCHIES:
                 raise ValueError(f"no tap hierarchy for {backbone!r}; choose from {sorted(HIERARCHIES)}")
@@ -155,6 +181,9 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         if len(centrings) != len(backbone.taps) or not set(centrings) <= set(CENTRINGS):
             raise ValueError(f"need one centring per tap ({len(backbone.taps)}) from {CENTRINGS}, got {centrings}")
         self.centrings = centrings
+        if parts not in PARTS:
+            raise ValueError(f"parts must be one of {PARTS}, got {parts!r}")
+        self.parts = parts
         if not scales or min(scales) <= 0:
             raise ValueError(f"scales must be positive template resize factors, got {scales}")
         self.device = torch.device(device)
@@ -191,8 +220,13 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         if not taps:
             taps = (min(range(len(self.extractor.taps)), key=lambda k: self.extractor.taps[k].stride),)
         per_tap = zip(*(self.extractor(resize_images(templates, size), taps) for size in sizes))  # [tap][scale]
-        spectra = [TemplateSpectra(features, centrings[k]) for k, features in zip(taps, per_tap)]
-        return PreparedTemplates(len(templates), (h, w), enlarge, taps, sizes, spectra)
+        spectra, cells, offsets = [], [], []
+        for k, features in zip(taps, per_tap):
+            split = [template_parts(f, self.parts) for f in features]  # [scale][part]
+            spectra.append(TemplateSpectra([part for parts in split for part, _ in parts], centrings[k]))
+            cells.append([tuple(f.shape[-2:]) for f in features])
+            offsets.append([[offset for _, offset in parts] for parts in split])
+        return PreparedTemplates(len(templates), (h, w), enlarge, taps, sizes, spectra, cells, offsets)
 
     def template_shape(self, prepared: PreparedTemplates) -> tuple[int, int, int]:
         return (prepared.count, *prepared.template_hw)
@@ -209,7 +243,8 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         fine = min(strides)
         weights = torch.tensor([self.weights[k] for k in prepared.taps])
         weights = (weights / weights.sum()).tolist()
-        scores = [maps[k].scores(spectra) for k, spectra in zip(prepared.taps, prepared.spectra)]  # [tap][scale]
+        scores = [_best_part(maps[k].scores(spectra), maps[k].size, cells, offsets)  # [tap][scale]
+                  for k, spectra, cells, offsets in zip(prepared.taps, prepared.spectra, prepared.cells, prepared.offsets)]
         finest = strides.index(fine)
         fused = []
         for scale in range(len(prepared.sizes)):
@@ -361,6 +396,23 @@ def _centre_px(row: torch.Tensor, col: torch.Tensor, stride: int, size: tuple[in
     """Caller's px (x, y) of the centre of a (h, w) = ``size`` template whose top-left corner lies on
     fine-grid cell (row, col) (stride px per cell) of an image enlarged by ``enlarge``."""
     return (col * stride + size[1] / 2) / enlarge, (row * stride + size[0] / 2) / enlarge
+
+
+def _best_part(part_scores: list[torch.Tensor], map_size: tuple[int, int], cells: list[tuple[int, int]],
+               offsets: list[list[tuple[int, int]]]) -> list[torch.Tensor]:
+    """Per scale, the best part's score at every place of the whole template, (B, H - h + 1, W - w + 1)
+    on a (H, W) map: ``part_scores`` lists each scale's parts in turn, each map indexed by the part's own
+    top-left cell, so the part at offset (di, dj) scores the template's place (p, q) at (p + di, q + dj)."""
+    maps, best = iter(part_scores), []
+    for (h, w), scale_offsets in zip(cells, offsets):
+        parts = [next(maps) for _ in scale_offsets]
+        if len(parts) == 1:
+            best.append(parts[0])
+            continue
+        rows, cols = map_size[0] - h + 1, map_size[1] - w + 1
+        best.append(torch.stack([scores[:, di:di + rows, dj:dj + cols]
+                                 for scores, (di, dj) in zip(parts, scale_offsets)]).amax(0))
+    return best
 
 
 def _on_fine_grid(scores: torch.Tensor, factor: int, size: tuple[int, int]) -> torch.Tensor:
