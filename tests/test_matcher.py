@@ -52,6 +52,12 @@ def hncc() -> HierarchicalNCCMatcher:
     return make_matcher("hncc_mobilenet_v2")
 
 
+@pytest.fixture(scope="module")
+def halves() -> HierarchicalNCCMatcher:
+    seed_mobilenet_v2()
+    return make_matcher("hncc_mobilenet_v2_halves")
+
+
 # ---------------------------------------------------------------- NCC (Eq. 1)
 @pytest.mark.parametrize("channels", [1, 3])
 def test_identity_backbone_ncc_equals_opencv(channels):
@@ -340,21 +346,19 @@ def half_hidden_scene(seed: int, side: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.parametrize("seed, side", [(2, "left"), (4, "top"), (6, "left")])
-def test_hncc_halves_finds_a_half_hidden_target_where_the_whole_template_takes_a_look_alike(hncc, seed, side):
+def test_hncc_halves_finds_a_half_hidden_target_where_the_whole_template_takes_a_look_alike(hncc, halves, seed, side):
     """On these scenes; on others of ``half_hidden_scene`` both find the target, or both lose it. The
     cover still shifts the deep taps' peak a little (up to 2.3 px here): their cells see past the half."""
     image, template = half_hidden_scene(seed, side)
     x, y, _ = hncc.match(image, template)
     assert abs(x - 59) > 50  # the whole template scores the blurred look-alike (or the table) higher
-    halves = make_matcher("hncc_mobilenet_v2_halves")
     x, y, _ = halves.match(image, template)
     assert abs(x - 59) < 3 and abs(y - 57) < 3
 
 
-def test_hncc_halves_finds_whole_targets_and_their_scale():
+def test_hncc_halves_finds_whole_targets_and_their_scale(halves):
     from pipeline.perception.hierarchical import template_parts
 
-    halves = make_matcher("hncc_mobilenet_v2_halves")
     assert halves.name == "hncc_mobilenet_v2_halves" and halves.estimates_scale
     features = torch.zeros(1, 2, 5, 4)
     assert [(tuple(part.shape[-2:]), offset) for part, offset in template_parts(features, "halves")] == [
