@@ -34,14 +34,20 @@ MatcherName = Literal[MATCHER_NAMES]
 """A matcher name, as a type (command lines list the choices)."""
 
 
+def _hncc_hierarchy(name: str) -> str | None:
+    """The ``HIERARCHIES`` key of ``hncc_<backbone>`` or ``hncc_<backbone>_halves``; None for other names."""
+    hierarchy = name.removeprefix("hncc_").removesuffix(HALVES)
+    return hierarchy if name in (f"hncc_{hierarchy}", f"hncc_{hierarchy}{HALVES}") and hierarchy in HIERARCHIES else None
+
+
 def matcher_settings(name: str) -> dict:
     """What the output of matcher ``name`` depends on besides its name, for datasets and runs to
     record: an ``hncc_*`` matcher's taps (``"hncc_taps": "1,4.conv.0,7.conv.0"``) and its default
     verification of ambiguous peaks (``"hncc_verification"``, ``Verification.setting``), which changed
     under the same name (``hncc_*_halves`` too: its halves are in its name); a ``cnn_*_verified``
     matcher's verification (``"verification"``); ``{}`` for the other matchers."""
-    hierarchy = name.removeprefix("hncc_").removesuffix(HALVES)
-    if name in (f"hncc_{hierarchy}", f"hncc_{hierarchy}{HALVES}") and hierarchy in HIERARCHIES:
+    hierarchy = _hncc_hierarchy(name)
+    if hierarchy is not None:
         return {"hncc_taps": ",".join(HIERARCHIES[hierarchy].taps), "hncc_verification": Verification().setting()}
     if name.startswith("cnn_") and name.endswith(VERIFIED):
         return {"verification": SINGLE_LAYER_VERIFICATION.setting()}
@@ -60,11 +66,10 @@ def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
         return verified_single_layer(backbone, **deep_kwargs)
     if name.startswith("cnn_") and name[4:] in BACKBONES:
         return DeepNCCMatcher(name[4:], **deep_kwargs)
-    hierarchy = name.removeprefix("hncc_").removesuffix(HALVES)
-    if name == f"hncc_{hierarchy}{HALVES}" and hierarchy in HIERARCHIES:
-        return HierarchicalNCCMatcher(hierarchy, parts="halves", name=name, **deep_kwargs)
-    if name == f"hncc_{hierarchy}" and hierarchy in HIERARCHIES:
-        return HierarchicalNCCMatcher(hierarchy, **deep_kwargs)
+    hierarchy = _hncc_hierarchy(name)
+    if hierarchy is not None:
+        parts = "halves" if name.endswith(HALVES) else "whole"
+        return HierarchicalNCCMatcher(hierarchy, parts=parts, name=name, **deep_kwargs)
     raise ValueError(f"unknown matcher {name!r}; choose from {MATCHER_NAMES}")
 
 

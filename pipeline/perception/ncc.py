@@ -166,19 +166,28 @@ class FeatureMapNCC:
         correlations = torch.cat([torch.fft.irfft2((self.spectrum * chunk).sum(2), s=self.size)
                                   for chunk in templates.conjugate_spectra(self.size).split(PRODUCT_CHUNK)])
         mean = self.mean.double()[:, :, 0, 0]  # (B, C)
+        windows = {}  # per window shape: its centred energy and, for "image" centring, the numerator's correction
         scores = []
         for k, (h, w) in enumerate(templates.shapes):
+            if (h, w) not in windows:  # template halves share shapes: each shape's window sums are taken once
+                windows[h, w] = self._window_terms(h, w)
+            window_energy, correction = windows[h, w]
             numerator = correlations[k, :, :height - h + 1, :width - w + 1]
-            window_energy = window_sum(self.energy_integral, h, w)
             if self.centring == "window":
-                channel_sums = window_sum(self.channel_integral, h, w)
-                window_energy = window_energy - channel_sums.square().sum(1) / (h * w)
                 template_energy = templates.square_sums[k]
             else:
-                numerator = numerator - window_sum(self.mean_weighted_integral, h, w)
+                numerator = numerator - correction
                 template_energy = (templates.square_sums[k] - 2 * (mean * templates.channel_sums[k]).sum(1)
                                    + h * w * mean.square().sum(1))
             template_energy = template_energy[:, None, None]
             floor = FLAT_WINDOW_EPS * template_energy
             scores.append((numerator / torch.sqrt(window_energy.clamp_min(0).maximum(floor) * template_energy)).float())
         return scores
+
+    def _window_terms(self, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """For every h x w window (cells): its centred energy (B, H-h+1, W-w+1) and, with ``"image"``
+        centring, the window sum of sum_c mu_c x~_c that the numerator subtracts (None otherwise)."""
+        energy = window_sum(self.energy_integral, h, w)
+        if self.centring == "window":
+            return energy - window_sum(self.channel_integral, h, w).square().sum(1) / (h * w), None
+        return energy, window_sum(self.mean_weighted_integral, h, w)
