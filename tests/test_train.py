@@ -120,6 +120,26 @@ def test_sac_options_that_the_warm_start_sets_are_refused_with_its_own_option(tm
     assert train_sac.parse_args(argv[:-2]).sac == SACConfig()  # defaults alone pass
 
 
+def test_demos_of_another_matcher_are_refused_before_anything_is_written(tmp_path, demos):
+    """The fixture's demos hold cnn_mobilenet_v2 states (the default task's matcher, named in their run
+    log); an agent on pixel NCC states would be cloned from another state's actions."""
+    import train_sac
+    from pipeline.rl.demos import check_demo_settings
+    from pipeline.rl.train import DemoSettingsError
+
+    out = tmp_path / "other_matcher"
+    with pytest.raises(DemoSettingsError, match="matcher 'cnn_mobilenet_v2' .demos. vs 'pixel_ncc' .agent.*--matcher"):
+        train(dataclasses.replace(tiny(out, demos, 1), matcher="pixel_ncc"))
+    assert not out.exists()
+    check_demo_settings(demos, matcher=train_sac.parse_args(["--demos", str(demos)]).matcher)  # the default passes
+    unnamed = tmp_path / "unnamed"  # a run log that leaves the matcher unnamed: the variant's default
+    unnamed.mkdir()
+    (unnamed / "collect_runs.json").write_text(json.dumps([dict(settings=dict(variant="realistic", matcher=None))]))
+    check_demo_settings(unnamed, variant="realistic", matcher="hncc_mobilenet_v2")
+    with pytest.raises(DemoSettingsError, match="matcher 'hncc_mobilenet_v2' .demos. vs 'hncc_mobilenet_v2_halves'"):
+        check_demo_settings(unnamed, variant="realistic", matcher="hncc_mobilenet_v2_halves")
+
+
 def test_image_rotation_is_refused_where_the_camera_mount_is_unknown(tmp_path):
     import train_sac
 

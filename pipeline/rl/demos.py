@@ -27,6 +27,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from pipeline.data.validate import RUNS_LOG
 from pipeline.perception.servo_state import step_state_size
 from pipeline.rl.buffer import ReplayBuffer
+from pipeline.servo_env import default_matcher
 from pipeline.rl.train import DemoSettingsError
 
 RECORDED_DEFAULTS = dict(variant="default", history=0, scale_source="matcher", hncc_taps="0,4.conv.0,7.conv.0",
@@ -64,19 +65,23 @@ def transitions_from_frames(state: np.ndarray, action: np.ndarray, reward: np.nd
 def check_demo_settings(root: str | Path, **expected) -> None:
     """Refuse demos recorded with other data settings than ``expected`` (e.g. ``variant``, ``history``),
     as the dataset's run log (``collect_runs.json``) states them; a setting the log predates counts as
-    ``RECORDED_DEFAULTS``'s. A longer recorded ``history`` is fine: ``demo_buffer(history=k)`` keeps
-    the last k + 1 steps of it."""
+    ``RECORDED_DEFAULTS``'s, and a ``matcher`` it leaves unnamed (None) the recorded variant's
+    ``default_matcher``. A longer recorded ``history`` is fine: ``demo_buffer(history=k)`` keeps the
+    last k + 1 steps of it."""
     path = Path(root) / RUNS_LOG
     runs = json.loads(path.read_text()) if path.is_file() else []
     recorded = next((run["settings"] for run in reversed(runs) if "settings" in run), None)
     if recorded is None:
         return
     have = {k: recorded.get(k, RECORDED_DEFAULTS.get(k)) for k in expected}
+    if "matcher" in have and have["matcher"] is None:
+        have["matcher"] = default_matcher(recorded.get("variant", RECORDED_DEFAULTS["variant"]),
+                                          recorded.get("control_mode"))
     wrong = {k: (have[k], v) for k, v in expected.items() if (have[k] < v if k in AT_LEAST else have[k] != v)}
     if wrong:
         raise DemoSettingsError(f"the demos at {root} were recorded with other settings than this agent's: "
                          + ", ".join(f"{k} {old!r} (demos) vs {new!r} (agent)" for k, (old, new) in wrong.items())
-                         + "; record demos with the same --variant and --relocalise and at least this --history (collect_demos.py"
+                         + "; record demos with the same --variant, --matcher and --relocalise and at least this --history (collect_demos.py"
                          + ("; demos of a 3-axis variant recorded before the goal-image scale error must be "
                             "recorded again" if "scale_source" in wrong else "")
                          + ("; demos recorded with another hncc matcher (its taps or its verification of "

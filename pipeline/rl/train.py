@@ -265,7 +265,7 @@ def train(cfg: TrainConfig) -> dict:
         raise ValueError("the warm start sets these SAC options itself: " + "; ".join(shadowed))
     if cfg.bc_warmstart:  # refuse demos of other settings before anything is built or written
         from pipeline.rl.demos import check_demo_settings  # imports lerobot: only when needed
-        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history,
+        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history, matcher=cfg.matcher,
                             **scale_settings(variant_action_dim(cfg.variant), cfg.relocalise),
                             **matcher_settings(cfg.matcher))
     checkpoint = cfg.out / CHECKPOINT
