@@ -374,6 +374,37 @@ def test_hncc_halves_finds_whole_targets_and_their_scale(halves):
     assert abs(x - 99.5) < 2 and abs(y - 119.5) < 2 and abs(np.log(sigma / (39 / 32))) < 0.1
 
 
+def look_alike_crowd(seed: int, blur: float) -> tuple[np.ndarray, np.ndarray]:
+    """``look_alike_scene``'s exact copy (centre (59, 57) px) among four copies blurred by ``blur`` px,
+    at (166, 186), (196, 46), (46, 206) and (126, 126): (image, template)."""
+    image = textured_scene(seed)
+    template = textured_scene(100 + seed)[60:92, 60:92].copy()
+    image[41:73, 43:75] = template
+    for row, col in ((170, 150), (30, 180), (190, 30), (110, 110)):
+        image[row:row + 32, col:col + 32] = cv2.GaussianBlur(template, (0, 0), blur)
+    return image, template
+
+
+@pytest.mark.parametrize("seed, blur", [(1, 0.8), (5, 1.2), (10, 0.8)])
+def test_hncc_halves_verify_five_places_and_find_the_exact_copy_behind_three_look_alikes(halves, seed, blur):
+    """On the first grid the exact copy is the 4th or 5th place here: 3 verified places (hncc's
+    number) take a blurred copy, the halves' 5 find it. On other scenes of ``look_alike_crowd`` both
+    find it, or both take a copy."""
+    from pipeline.perception import matcher_settings
+    from pipeline.perception.hierarchical import PART_VERIFICATIONS
+
+    assert halves.verification == PART_VERIFICATIONS["halves"] and halves.verification.candidates == 5
+    assert matcher_settings("hncc_mobilenet_v2_halves")["hncc_verification"].startswith("5,")
+    assert matcher_settings("hncc_mobilenet_v2")["hncc_verification"].startswith("3,")  # the chain's hncc is unchanged
+    image, template = look_alike_crowd(seed, blur)
+    three = HierarchicalNCCMatcher(halves.extractor, halves.weights, halves.centrings, parts="halves",
+                                   verification=Verification(candidates=3))
+    x, y, _ = three.match(image, template)
+    assert abs(x - 59) > 50 or abs(y - 57) > 50
+    x, y, _ = halves.match(image, template)
+    assert abs(x - 59) < 2 and abs(y - 57) < 2
+
+
 def test_hncc_refuses_bad_settings():
     with pytest.raises(ValueError, match="one non-negative weight per tap"):
         HierarchicalNCCMatcher(MultiTapExtractor(torchvision.models.mobilenet_v2().features, ("0",), (0,) * 3,

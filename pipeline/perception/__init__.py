@@ -15,8 +15,8 @@ from pipeline.perception.backbones import BACKBONES
 from pipeline.perception.base import TemplateMatcher
 from pipeline.perception.classical import KeypointMatcher, PixelNCCMatcher
 from pipeline.perception.deep_ncc import DeepNCCMatcher
-from pipeline.perception.hierarchical import (HIERARCHIES, SINGLE_LAYER_VERIFICATION, VERIFIED_BACKBONES,
-                                               HierarchicalNCCMatcher, Verification, verified_single_layer)
+from pipeline.perception.hierarchical import (HIERARCHIES, PART_VERIFICATIONS, SINGLE_LAYER_VERIFICATION,
+                                               VERIFIED_BACKBONES, HierarchicalNCCMatcher, verified_single_layer)
 
 DEFAULT_MATCHER = "cnn_mobilenet_v2"
 VERIFIED = "_verified"
@@ -48,7 +48,8 @@ def matcher_settings(name: str) -> dict:
     matcher's verification (``"verification"``); ``{}`` for the other matchers."""
     hierarchy = _hncc_hierarchy(name)
     if hierarchy is not None:
-        return {"hncc_taps": ",".join(HIERARCHIES[hierarchy].taps), "hncc_verification": Verification().setting()}
+        verification = PART_VERIFICATIONS["halves" if name.endswith(HALVES) else "whole"]
+        return {"hncc_taps": ",".join(HIERARCHIES[hierarchy].taps), "hncc_verification": verification.setting()}
     if name.startswith("cnn_") and name.endswith(VERIFIED):
         return {"verification": SINGLE_LAYER_VERIFICATION.setting()}
     return {}

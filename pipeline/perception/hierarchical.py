@@ -108,6 +108,14 @@ scoring the place. On the realistic scenes most misses are targets half hidden b
 seen in perspective (docs/design.md, "Halves")."""
 
 
+PART_VERIFICATIONS = {"whole": Verification(), "halves": Verification(candidates=5)}
+"""Each ``PARTS``' default verification of ambiguous peaks. The halves verify 5 places instead of 3:
+half of another object scores near the target more often, and the target is then one of the 3rd
+to 5th places (realistic 500 frames: 95.8 against 95.2 %, held-out 300: 96.0 against 95.7 %, no
+frame lost; 8 places gained nothing more; for the whole template 5 places changed 3 of the 500
+frames, 2 gained and 1 lost, so it keeps 3; docs/design.md, "Halves")."""
+
+
 def template_parts(features: torch.Tensor, parts: str) -> list[tuple[torch.Tensor, tuple[int, int]]]:
     """(B, C, h, w) template features (cells) -> the parts that ``parts`` names, each with its offset
     (rows, cols) in cells from the template's top-left cell. A side of one cell is not halved: such a
@@ -159,15 +167,16 @@ class HierarchicalNCCMatcher(TemplateMatcher):
 
     def __init__(self, backbone: str | MultiTapExtractor = "mobilenet_v2", weights: tuple[float, ...] | None = None,
                  centrings: tuple[str, ...] | None = None, scales: tuple[float, ...] = DEFAULT_SCALES,
-                 min_template_side: int = 32, verification: Verification | None = Verification(),
+                 min_template_side: int = 32, verification: Verification | None | str = "parts",
                  parts: str = "whole", device: str | torch.device = "cpu", download: bool = False,
                  name: str | None = None):
         """backbone: a key of HIERARCHIES (its taps, weights, centrings) or a ready MultiTapExtractor;
         weights: fusion weight per tap (default: the hierarchy's, or equal); centrings: per tap,
         ``"window"`` (Eq. 1) or ``"image"`` (default: the hierarchy's, or all ``"window"``); scales:
         template resize factors; min_template_side: px below which templates and images are enlarged;
-        verification: how ambiguous peaks are verified (None: never); parts: what each tap correlates
-        (``PARTS``); name: the matcher's name (default ``hncc_<backbone>``)."""
+        verification: how ambiguous peaks are verified (None: never; ``"parts"``: the default of
+        ``parts``, ``PART_VERIFICATIONS``); parts: what each tap correlates (``PARTS``); name: the
+        matcher's name (default ``hncc_<backbone>``)."""
         if isinstance(backbone, str):
             if backbone not in HIERARCHIES:
                 raise ValueError(f"no tap hierarchy for {backbone!r}; choose from {sorted(HIERARCHIES)}")
@@ -192,6 +201,8 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         self.scales = tuple(sorted(scales))
         self.estimates_scale = len(self.scales) > 1
         self.min_template_side = min_template_side
+        if verification == "parts":
+            verification = PART_VERIFICATIONS[parts]
         if verification is not None and (verification.candidates < 2 or verification.enlarge <= 1):
             raise ValueError(f"verification needs >= 2 candidates and enlarge > 1, got {verification}")
         self.verification = verification
