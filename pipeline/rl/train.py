@@ -263,14 +263,14 @@ def train(cfg: TrainConfig) -> dict:
     shadowed = shadowed_sac_options(cfg.sac) if cfg.bc_warmstart else []
     if shadowed:
         raise ValueError("the warm start sets these SAC options itself: " + "; ".join(shadowed))
+    checkpoint = cfg.out / CHECKPOINT
+    state = load_checkpoint(checkpoint) if checkpoint.exists() else None
+    changes = _resume_changes(cfg, state) if state is not None else {}  # a resume lists every changed setting
     if cfg.bc_warmstart:  # refuse demos of other settings before anything is built or written
         from pipeline.rl.demos import check_demo_settings  # imports lerobot: only when needed
         check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history, matcher=cfg.matcher,
                             **scale_settings(variant_action_dim(cfg.variant), cfg.relocalise),
                             **matcher_settings(cfg.matcher))
-    checkpoint = cfg.out / CHECKPOINT
-    state = load_checkpoint(checkpoint) if checkpoint.exists() else None
-    changes = _resume_changes(cfg, state) if state is not None else {}
     cfg.out.mkdir(parents=True, exist_ok=True)
     horizon = {} if cfg.max_episode_steps is None else {"max_episode_steps": cfg.max_episode_steps}
     pixels = cfg.agent == "pixels"
