@@ -34,10 +34,13 @@ MatcherName = Literal[MATCHER_NAMES]
 """A matcher name, as a type (command lines list the choices)."""
 
 
-def _hncc_hierarchy(name: str) -> str | None:
-    """The ``HIERARCHIES`` key of ``hncc_<backbone>`` or ``hncc_<backbone>_halves``; None for other names."""
+def _hncc_spec(name: str) -> tuple[str, str] | None:
+    """The ``HIERARCHIES`` key and the ``PARTS`` of ``hncc_<backbone>`` ("whole") or
+    ``hncc_<backbone>_halves`` ("halves"); None for other names."""
     hierarchy = name.removeprefix("hncc_").removesuffix(HALVES)
-    return hierarchy if name in (f"hncc_{hierarchy}", f"hncc_{hierarchy}{HALVES}") and hierarchy in HIERARCHIES else None
+    if hierarchy not in HIERARCHIES:
+        return None
+    return {f"hncc_{hierarchy}": (hierarchy, "whole"), f"hncc_{hierarchy}{HALVES}": (hierarchy, "halves")}.get(name)
 
 
 def matcher_settings(name: str) -> dict:
@@ -46,10 +49,11 @@ def matcher_settings(name: str) -> dict:
     verification of ambiguous peaks (``"hncc_verification"``, ``Verification.setting``), which changed
     under the same name (``hncc_*_halves`` too: its halves are in its name); a ``cnn_*_verified``
     matcher's verification (``"verification"``); ``{}`` for the other matchers."""
-    hierarchy = _hncc_hierarchy(name)
-    if hierarchy is not None:
-        verification = PART_VERIFICATIONS["halves" if name.endswith(HALVES) else "whole"]
-        return {"hncc_taps": ",".join(HIERARCHIES[hierarchy].taps), "hncc_verification": verification.setting()}
+    hncc = _hncc_spec(name)
+    if hncc is not None:
+        hierarchy, parts = hncc
+        return {"hncc_taps": ",".join(HIERARCHIES[hierarchy].taps),
+                "hncc_verification": PART_VERIFICATIONS[parts].setting()}
     if name.startswith("cnn_") and name.endswith(VERIFIED):
         return {"verification": SINGLE_LAYER_VERIFICATION.setting()}
     return {}
@@ -67,9 +71,9 @@ def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
         return verified_single_layer(backbone, **deep_kwargs)
     if name.startswith("cnn_") and name[4:] in BACKBONES:
         return DeepNCCMatcher(name[4:], **deep_kwargs)
-    hierarchy = _hncc_hierarchy(name)
-    if hierarchy is not None:
-        parts = "halves" if name.endswith(HALVES) else "whole"
+    hncc = _hncc_spec(name)
+    if hncc is not None:
+        hierarchy, parts = hncc
         return HierarchicalNCCMatcher(hierarchy, parts=parts, name=name, **deep_kwargs)
     raise ValueError(f"unknown matcher {name!r}; choose from {MATCHER_NAMES}")
 
