@@ -160,7 +160,7 @@ def main() -> None:
         return main_pairs(args, config)
 
     frames, rejected = load_or_render(args)
-    frames = Frames(**{k: v[:args.scenes] for k, v in vars(frames).items()})
+    frames = Frames(**{k: v if v is None else v[:args.scenes] for k, v in vars(frames).items()})
     zoom = None
     if args.zoom is not None:
         frames, zoom = zoom_frames(frames, *args.zoom, seed=args.first_seed)

@@ -42,7 +42,7 @@ from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_t
                                  make_controller, markdown_table, save_action_picture)
 from pipeline.perception import MatcherName, TemplateMatcher, make_matcher  # noqa: E402
 from pipeline.perception.goal_registration import GoalRegistration  # noqa: E402
-from pipeline.perception.servo_state import (DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, SCALE_SOURCES,  # noqa: E402
+from pipeline.perception.servo_state import (DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, SCALE_SOURCES, goal_contexts,  # noqa: E402
                                              relocalise_problem, scale_matcher_problem)
 from pipeline.distributed import with_ray_default  # noqa: E402
 from pipeline.servo_env import default_matcher, make_servo_env  # noqa: E402
@@ -141,7 +141,8 @@ def save_registration_picture(path: Path, episode, matcher: TemplateMatcher) -> 
     if episode.goal_image is None:
         return None
     goal = torch.from_numpy(episode.goal_image)[None]
-    goal_centre = matcher.match_batch(goal, matcher.prepare(torch.from_numpy(episode.template)[None]))[0, :2]
+    prepared = matcher.prepare_in_context(torch.from_numpy(episode.template)[None], goal_contexts(goal))
+    goal_centre = matcher.match_batch(goal, prepared)[0, :2]
     registration = GoalRegistration()
     prepared = registration.prepare(goal)[0]
     moved = [i for i, relocalised in enumerate(episode.relocalised) if relocalised]

@@ -101,6 +101,8 @@ Variant = Literal[VARIANTS]
 """A variant name, as a type (command lines list the choices)."""
 OBJECT_KINDS = ("box", "sphere", "cylinder", "capsule")
 TEMPLATE_SIZE = 32
+TEMPLATE_BOX = (WRIST_CAMERA_SIZE // 2 - TEMPLATE_SIZE // 2,) * 2 + (TEMPLATE_SIZE,) * 2
+"""(x, y, w, h) px of the template in the goal image: its centre crop."""
 CONTROL_FREQ = 10
 """Control steps per second (Hz); the physics runs at 100 Hz."""
 
@@ -807,5 +809,5 @@ class UR5eVisualServoEnv(BaseEnv):
     @property
     def template(self) -> torch.Tensor:
         """(num_envs, 32, 32, 3) uint8 crop of the goal image around its centre."""
-        lo = WRIST_CAMERA_SIZE // 2 - TEMPLATE_SIZE // 2
-        return self.goal_image[:, lo:lo + TEMPLATE_SIZE, lo:lo + TEMPLATE_SIZE]
+        x, y, w, h = TEMPLATE_BOX
+        return self.goal_image[:, y:y + h, x:x + w]

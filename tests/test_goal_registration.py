@@ -229,6 +229,20 @@ def test_relocalisation_finds_the_target_that_the_template_alone_misses():
         make_servo_env("hncc_mobilenet_v2", variant="default", relocalise=8)
 
 
+def test_the_servo_env_gives_a_context_matcher_the_goal_image_and_its_look_alikes_find_the_target():
+    """The same episode, 1,000,007, relocalisation off: prepared in its goal image, the look-alikes
+    matcher explains away the object that hncc takes and finds the target on the first frame."""
+    from pipeline.servo_env import make_servo_env
+
+    env = make_servo_env("hncc_mobilenet_v2_lookalikes", variant="realistic", relocalise=0)
+    try:
+        obs, _ = env.reset(seed=1_000_007)
+        assert len(env._templates.look_alikes) == 1 and env._templates.look_alikes[0].count == 4
+        assert float(torch.linalg.norm(obs["matched_px"][0] - obs["extra"]["target_pixel"][0])) < 8
+    finally:
+        env.close()
+
+
 def test_every_script_refuses_relocalisation_where_there_is_no_goal_registration_in_one_line(tmp_path):
     """--relocalise K on a 2-axis variant (or with the matcher's e_s) is refused by the arguments'
     check, naming the flag and the fix, before anything is built or written."""

@@ -13,7 +13,7 @@ from torch import nn
 from pipeline.perception import MATCHER_NAMES, DeepNCCMatcher, HierarchicalNCCMatcher, make_matcher
 from pipeline.perception.backbones import (BACKBONES, FeatureExtractor, MultiTapExtractor, choose_layer,
                                            layer_geometries, tap_geometry)
-from pipeline.perception.hierarchical import Verification
+from pipeline.perception.hierarchical import LookAlikes, Verification
 from pipeline.perception.ncc import FeatureMapNCC, TemplateSpectra, ncc_map
 from pipeline.perception.weights import (MOBILENET_V2_FILE, MissingWeightsError, checkpoint_path, has_expected_hash,
                                          seed_mobilenet_v2)
@@ -405,6 +405,51 @@ def test_hncc_halves_verify_five_places_and_find_the_exact_copy_behind_three_loo
     assert abs(x - 59) < 2 and abs(y - 57) < 2
 
 
+def look_alike_in_picture(seed: int, noise: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A template cut from the centre of a picture that also shows a look-alike (the template with its
+    right quarter of another texture); the search image holds the target with pixel noise of std
+    ``noise`` (centre (76, 166) px) and the look-alike unchanged (centre (186, 56)): (picture, image, template)."""
+    rng = np.random.default_rng(seed)
+    template = textured_scene(100 + seed)[60:92, 60:92].copy()
+    look_alike = template.copy()
+    look_alike[:, -8:] = textured_scene(200 + seed)[10:42, 10:18]
+    picture = textured_scene(seed)
+    picture[112:144, 112:144] = template
+    picture[40:72, 180:212] = look_alike
+    image = textured_scene(50 + seed)
+    image[150:182, 60:92] = np.clip(template + rng.normal(0, noise, template.shape), 0, 255).astype(np.uint8)
+    image[40:72, 170:202] = look_alike
+    return picture, image, template
+
+
+@pytest.mark.parametrize("seed, noise", [(2, 15), (4, 8), (5, 8)])
+def test_look_alikes_seen_in_the_template_s_picture_are_explained_away(hncc, seed, noise):
+    """The look-alike scores above the noisy target and hncc takes it; cut from the picture, it
+    explains its own place better than the template does, and the target wins. Without the
+    picture (``prepare``) the matcher is hncc, bit for bit. On other seeds of this scene both
+    find the target, or both take the look-alike."""
+    from pipeline.perception import matcher_settings
+    from pipeline.perception.base import TemplateContext
+    from pipeline.perception.servo_state import goal_contexts
+
+    look_alikes = make_matcher("hncc_mobilenet_v2_lookalikes")
+    assert look_alikes.uses_context and not hncc.uses_context
+    assert matcher_settings("hncc_mobilenet_v2_lookalikes")["hncc_look_alikes"] == look_alikes.look_alikes.setting()
+    assert "hncc_look_alikes" not in matcher_settings("hncc_mobilenet_v2")
+    picture, image, template = look_alike_in_picture(seed, noise)
+    x, y, _ = hncc.match(image, template)
+    assert abs(x - 186) < 3 and abs(y - 56) < 3
+    image, template = torch.from_numpy(image)[None], torch.from_numpy(template)[None]
+    torch.testing.assert_close(look_alikes.match_with_scale(image, look_alikes.prepare(template)),
+                               hncc.match_with_scale(image, hncc.prepare(template)), atol=0, rtol=0)
+    prepared = look_alikes.prepare_in_context(template, goal_contexts(torch.from_numpy(picture)[None]))
+    assert prepared.look_alikes[0].count == look_alikes.look_alikes.count
+    x, y, _ = look_alikes.match_batch(image, prepared)[0].tolist()
+    assert abs(x - 76) < 2 and abs(y - 166) < 2
+    with pytest.raises(ValueError, match="one context picture and one"):
+        look_alikes.prepare_in_context(template, TemplateContext(torch.from_numpy(picture)[None], torch.zeros(1, 3)))
+
+
 def test_hncc_refuses_bad_settings():
     with pytest.raises(ValueError, match="one non-negative weight per tap"):
         HierarchicalNCCMatcher(MultiTapExtractor(torchvision.models.mobilenet_v2().features, ("0",), (0,) * 3,
@@ -415,6 +460,10 @@ def test_hncc_refuses_bad_settings():
         HierarchicalNCCMatcher(verification=Verification(candidates=1))
     with pytest.raises(ValueError, match="parts must be one of"):
         HierarchicalNCCMatcher(parts="quarters")
+    with pytest.raises(ValueError, match="look_alikes needs count >= 1"):
+        HierarchicalNCCMatcher(look_alikes=LookAlikes(weight=0.0))
+    with pytest.raises(ValueError, match="look_alikes' parts must be one of"):
+        HierarchicalNCCMatcher(look_alikes=LookAlikes(parts="thirds"))
 
 
 @pytest.mark.gpu
@@ -487,9 +536,15 @@ def test_unknown_matcher_name_lists_the_choices():
     with pytest.raises(ValueError, match="cnn_mobilenet_v2"):
         make_matcher("cnn_resnet")
     assert set(MATCHER_NAMES) == {"sift", "orb", "pixel_ncc", "cnn_mobilenet_v2", "cnn_vgg16", "cnn_mobilenet_v2_verified",
-                                  "hncc_mobilenet_v2", "hncc_vgg16", "hncc_mobilenet_v2_halves", "hncc_vgg16_halves"}
-    with pytest.raises(ValueError, match="unknown matcher 'hncc_resnet_halves'"):
-        make_matcher("hncc_resnet_halves")
+                                  "hncc_mobilenet_v2", "hncc_vgg16", "hncc_mobilenet_v2_halves", "hncc_vgg16_halves",
+                                  "hncc_mobilenet_v2_lookalikes", "hncc_vgg16_lookalikes",
+                                  "hncc_mobilenet_v2_halves_lookalikes", "hncc_vgg16_halves_lookalikes"}
+    for name in ("hncc_resnet_halves", "hncc_mobilenet_v2_lookalikes_halves", "hncc_mobilenet_v2_lookalikes_lookalikes"):
+        with pytest.raises(ValueError, match=f"unknown matcher '{name}'"):
+            make_matcher(name)
+    matcher = make_matcher("hncc_mobilenet_v2_halves_lookalikes")
+    assert (matcher.name, matcher.parts, matcher.look_alikes) == ("hncc_mobilenet_v2_halves_lookalikes", "halves",
+                                                                  LookAlikes())
 
 
 # ---------------------------------------------------------------- classical baselines

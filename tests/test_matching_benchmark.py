@@ -82,6 +82,9 @@ def test_pairs_load_in_order_and_mislabelled_frames_keep_time_order(tmp_path):
     assert pairs[0].template_box.tolist() == [6, 6, 8, 9] and pairs[0].true_box.tolist() == [5, 5, 8, 9]
     assert pairs[1].template().shape == (12, 10, 3)  # rows round(2.25)..round(14.25), cols round(1.5)..round(11.5)
     assert pairs[1].search_image.shape == (40, 60, 3)
+    context = pairs[1].template_context()  # the template's picture and where it was cut, for prepare_in_context
+    assert context.boxes.tolist() == [[2.0, 2.0, 10.0, 12.0]] and np.array_equal(context.images[0], pairs[1].template_image)
+    assert np.array_equal(pairs[1].template_image[2:14, 2:12], pairs[1].template())
 
 
 @pytest.mark.parametrize("problem, words", [("missing box", "is missing"), ("bad box", "x,y,w,h"),
@@ -135,3 +138,26 @@ def test_the_benchmark_s_last_line_carries_the_host_and_the_ratio_to_pixel_ncc(t
     assert last["methods"]["pixel_ncc"]["ms_vs_pixel_ncc"] == 1.0
     ratio = last["methods"]["orb"]["ms_per_match"] / last["methods"]["pixel_ncc"]["ms_per_match"]
     assert last["methods"]["orb"]["ms_vs_pixel_ncc"] == pytest.approx(ratio, abs=0.01)
+
+
+def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
+    """Rendered frames keep each template's picture; frames saved before that load without it, and a
+    matcher that uses it (``uses_context``) then says to render them again."""
+    from pipeline.perception import make_matcher
+    from pipeline.perception.benchmark import render_frames, run_method
+    from tasks.visual_servo import TEMPLATE_BOX
+
+    frames, _ = render_frames(2, 4, variant="realistic")
+    x, y, w, h = TEMPLATE_BOX
+    assert np.array_equal(frames.goal_images[:, y:y + h, x:x + w], frames.templates)
+    contexts = frames.template_contexts(slice(1, 2))
+    assert contexts.images.shape == (1, 256, 256, 3) and contexts.boxes.tolist() == [list(map(float, TEMPLATE_BOX))]
+    frames.save(tmp_path / "new.npz")
+    assert np.array_equal(Frames.load(tmp_path / "new.npz").goal_images, frames.goal_images)
+    old = Frames(**{**vars(frames), "goal_images": None})
+    old.save(tmp_path / "old.npz")
+    assert "goal_images" not in np.load(tmp_path / "old.npz").files and Frames.load(tmp_path / "old.npz").goal_images is None
+    matcher = make_matcher("hncc_mobilenet_v2_halves_lookalikes")
+    with pytest.raises(ValueError, match="delete the frames file and run again"):
+        run_method(matcher, Frames.load(tmp_path / "old.npz"))
+    assert run_method(matcher, frames)["predictions"].shape == (2, 3)

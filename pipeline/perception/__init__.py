@@ -6,7 +6,9 @@ batched ``match_batch(images, templates) -> (B, 3)`` tensor; see ``base`` for th
 method, one layer), ``cnn_<backbone>_verified`` (the same, ambiguous peaks matched again at twice
 the resolution), ``hncc_<backbone>`` (hierarchical: NCC fused over several depths and searched
 over template scales, with a scale estimate), ``hncc_<backbone>_halves`` (the same, each depth scoring
-the best of the template's four halves, for partly hidden targets) or a baseline ``sift``, ``orb``, ``pixel_ncc``.
+the best of the template's four halves, for partly hidden targets), either with ``_lookalikes`` (objects
+that looked like the target in the template's picture explained away, ``LookAlikes``) or a baseline
+``sift``, ``orb``, ``pixel_ncc``.
 """
 
 from typing import Literal
@@ -15,7 +17,7 @@ from pipeline.perception.backbones import BACKBONES
 from pipeline.perception.base import TemplateMatcher
 from pipeline.perception.classical import KeypointMatcher, PixelNCCMatcher
 from pipeline.perception.deep_ncc import DeepNCCMatcher
-from pipeline.perception.hierarchical import (HIERARCHIES, PART_VERIFICATIONS, SINGLE_LAYER_VERIFICATION,
+from pipeline.perception.hierarchical import (HIERARCHIES, LOOK_ALIKES, PART_VERIFICATIONS, SINGLE_LAYER_VERIFICATION,
                                                VERIFIED_BACKBONES, HierarchicalNCCMatcher, verified_single_layer)
 
 DEFAULT_MATCHER = "cnn_mobilenet_v2"
@@ -23,37 +25,46 @@ VERIFIED = "_verified"
 """Suffix of ``cnn_<backbone>_verified``, the paper's matcher with its ambiguous peaks verified."""
 HALVES = "_halves"
 """Suffix of ``hncc_<backbone>_halves``, the hierarchical matcher scoring the template's best half."""
+LOOKALIKES = "_lookalikes"
+"""Last suffix of an ``hncc_`` matcher that explains away look-alikes in the template's picture."""
 SCALE_MATCHER = "hncc_mobilenet_v2"
 """The matcher used where the state needs the scale error (3-axis actions): it estimates scale."""
 MATCHER_NAMES = ("sift", "orb", "pixel_ncc", *(f"cnn_{b}" for b in BACKBONES),
                  *(f"cnn_{b}{VERIFIED}" for b in VERIFIED_BACKBONES), *(f"hncc_{b}" for b in HIERARCHIES),
-                 *(f"hncc_{b}{HALVES}" for b in HIERARCHIES))
+                 *(f"hncc_{b}{HALVES}" for b in HIERARCHIES),
+                 *(f"hncc_{b}{parts}{LOOKALIKES}" for b in HIERARCHIES for parts in ("", HALVES)))
 SCALE_MATCHERS = tuple(name for name in MATCHER_NAMES if name.startswith("hncc_"))
 """The matchers that estimate scale (with their default template scales), as a 3-axis state needs."""
 MatcherName = Literal[MATCHER_NAMES]
 """A matcher name, as a type (command lines list the choices)."""
 
 
-def _hncc_spec(name: str) -> tuple[str, str] | None:
-    """The ``HIERARCHIES`` key and the ``PARTS`` of ``hncc_<backbone>`` ("whole") or
-    ``hncc_<backbone>_halves`` ("halves"); None for other names."""
-    hierarchy = name.removeprefix("hncc_").removesuffix(HALVES)
+def _hncc_spec(name: str) -> tuple[str, str, bool] | None:
+    """The ``HIERARCHIES`` key, the ``PARTS`` (``hncc_<backbone>``: "whole", ``hncc_<backbone>_halves``:
+    "halves") and whether it explains away look-alikes (``_lookalikes`` last) of an hncc name; None
+    for other names."""
+    look_alikes = name.endswith(LOOKALIKES)
+    stem = name.removesuffix(LOOKALIKES)
+    hierarchy = stem.removeprefix("hncc_").removesuffix(HALVES)
     if hierarchy not in HIERARCHIES:
         return None
-    return {f"hncc_{hierarchy}": (hierarchy, "whole"), f"hncc_{hierarchy}{HALVES}": (hierarchy, "halves")}.get(name)
+    parts = {f"hncc_{hierarchy}": "whole", f"hncc_{hierarchy}{HALVES}": "halves"}.get(stem)
+    return None if parts is None else (hierarchy, parts, look_alikes)
 
 
 def matcher_settings(name: str) -> dict:
     """What the output of matcher ``name`` depends on besides its name, for datasets and runs to
     record: an ``hncc_*`` matcher's taps (``"hncc_taps": "1,4.conv.0,7.conv.0"``) and its default
     verification of ambiguous peaks (``"hncc_verification"``, ``Verification.setting``), which changed
-    under the same name (``hncc_*_halves`` too: its halves are in its name); a ``cnn_*_verified``
+    under the same name (``hncc_*_halves`` too: its halves are in its name), and for ``_lookalikes``
+    their settings (``"hncc_look_alikes"``, ``LookAlikes.setting``); a ``cnn_*_verified``
     matcher's verification (``"verification"``); ``{}`` for the other matchers."""
     hncc = _hncc_spec(name)
     if hncc is not None:
-        hierarchy, parts = hncc
+        hierarchy, parts, look_alikes = hncc
         return {"hncc_taps": ",".join(HIERARCHIES[hierarchy].taps),
-                "hncc_verification": PART_VERIFICATIONS[parts].setting()}
+                "hncc_verification": PART_VERIFICATIONS[parts].setting(),
+                **({"hncc_look_alikes": LOOK_ALIKES.setting()} if look_alikes else {})}
     if name.startswith("cnn_") and name.endswith(VERIFIED):
         return {"verification": SINGLE_LAYER_VERIFICATION.setting()}
     return {}
@@ -73,8 +84,9 @@ def make_matcher(name: str = DEFAULT_MATCHER, **deep_kwargs) -> TemplateMatcher:
         return DeepNCCMatcher(name[4:], **deep_kwargs)
     hncc = _hncc_spec(name)
     if hncc is not None:
-        hierarchy, parts = hncc
-        return HierarchicalNCCMatcher(hierarchy, parts=parts, name=name, **deep_kwargs)
+        hierarchy, parts, look_alikes = hncc
+        return HierarchicalNCCMatcher(hierarchy, parts=parts, look_alikes=LOOK_ALIKES if look_alikes else None,
+                                      name=name, **deep_kwargs)
     raise ValueError(f"unknown matcher {name!r}; choose from {MATCHER_NAMES}")
 
 

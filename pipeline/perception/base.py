@@ -8,8 +8,12 @@ that cannot locate the template (``lost``) returns x = y = NaN and score 0.
 
 Templates are fixed over an episode: ``prepare`` turns them into whatever the matcher compares
 against (features, keypoints) once, and ``match_batch`` accepts the prepared form on every step.
+Where the templates were cut from larger pictures (the goal image, a video's first frame),
+``prepare_in_context`` also gets those pictures (``TemplateContext``); a matcher that can use them
+(``uses_context``) learns from them what else in the scene looks like its template.
 """
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -37,16 +41,32 @@ def check_fits(image_hw: tuple[int, int], template_hw: tuple[int, int]) -> None:
                          f"{image_hw[0]}x{image_hw[1]} px; crop the template or use a larger image")
 
 
+@dataclass
+class TemplateContext:
+    """The pictures templates were cut from, and where.
+
+    images: (B, H, W, 3) uint8, one per template; boxes: (B, 4) float x, y, w, h in px of each
+    template in its picture (``x, y``: the top-left corner, this module's pixel convention)."""
+    images: torch.Tensor
+    boxes: torch.Tensor
+
+
 class TemplateMatcher:
     """Finds a template in images; subclasses implement ``prepare``, ``template_shape`` and ``match_prepared``."""
 
     name: str = "matcher"
     estimates_scale: bool = False
     """True if the matcher offers ``match_with_scale`` -> (B, 4) (x, y, score, scale)."""
+    uses_context: bool = False
+    """True if ``prepare_in_context`` uses the templates' pictures (otherwise it is ``prepare``)."""
 
     def prepare(self, templates: torch.Tensor) -> Any:
         """(B, h, w, 3) uint8 templates -> the matcher's cached form of them (one per episode)."""
         raise NotImplementedError
+
+    def prepare_in_context(self, templates: torch.Tensor, context: TemplateContext) -> Any:
+        """``prepare``, told which pictures the templates were cut from; ignored unless ``uses_context``."""
+        return self.prepare(templates)
 
     def match_prepared(self, images: torch.Tensor, prepared: Any) -> torch.Tensor:
         """(B, H, W, 3) uint8 images against prepared templates -> (B, 3) float32 (x, y, score)."""

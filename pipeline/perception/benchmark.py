@@ -3,7 +3,9 @@
 Frames: for each seed, reset ``UR5eVisualServo-v1`` (random layout and lighting), drive the
 camera from home with one random velocity held for 0-``MAX_RANDOM_STEPS`` steps (a random pose),
 and keep the frame only if every object's segmentation id is visible. Template = the episode's
-``template`` (template phase, nominal light); map image = the servo-phase wrist image.
+``template`` (template phase, nominal light), the centre crop of its ``goal_image`` (kept for the
+matchers that use the template's picture, ``TemplateMatcher.uses_context``); map image = the
+servo-phase wrist image.
 Ground truth = the largest 8-connected component of the target's segmentation mask; a match is a
 hit when the predicted point lies inside that component; the pixel error is measured to its
 centroid. Every method sees the same frames; time per match is one image at batch 1 with the
@@ -25,6 +27,8 @@ from tqdm import tqdm
 
 import tasks
 from pipeline.perception import DeepNCCMatcher, TemplateMatcher
+from pipeline.perception.base import TemplateContext
+from pipeline.perception.servo_state import goal_contexts
 from pipeline.rollout import run_episode
 from pipeline.stats import wilson_interval
 
@@ -43,14 +47,25 @@ class Frames:
     light_params: np.ndarray  # (N, 4) azimuth, elevation (rad), brightness, diffuse coefficient
     object_kinds: np.ndarray  # (N, 1 + distractors) index into tasks.visual_servo.OBJECT_KINDS, target first
     object_colours: np.ndarray  # (N, 1 + distractors, 3) RGB in [0, 1], target first
+    goal_images: np.ndarray | None = None  # (N, H, W, 3) uint8 template-phase wrist images; None: not kept
 
     def save(self, path: Path) -> None:
-        np.savez_compressed(path, **{f.name: getattr(self, f.name) for f in fields(self)})
+        np.savez_compressed(path, **{f.name: getattr(self, f.name) for f in fields(self)
+                                     if getattr(self, f.name) is not None})
 
     @classmethod
     def load(cls, path: Path) -> "Frames":
+        """Frames saved by ``save``; files written before ``goal_images`` was kept load without them."""
         with np.load(path) as data:
-            return cls(**{f.name: data[f.name] for f in fields(cls)})
+            return cls(**{f.name: data[f.name] for f in fields(cls) if f.name in data.files})
+
+    def template_contexts(self, frames: slice = slice(None)) -> TemplateContext:
+        """The ``frames``' templates' pictures (their goal images) and boxes there (the centre crop),
+        for ``TemplateMatcher.prepare_in_context``."""
+        if self.goal_images is None:
+            raise ValueError("these frames were saved without their goal images (before they were kept); "
+                             "delete the frames file and run again to render it with them")
+        return goal_contexts(torch.from_numpy(self.goal_images[frames]))
 
     def __len__(self) -> int:
         return len(self.seeds)
@@ -110,7 +125,7 @@ def _render_one(env, seed: int):
     extra = {k: v[0].cpu().numpy().copy() for k, v in obs["extra"].items()}  # copies: the env reuses its buffers
     return (np.int64(seed), obs["sensor_data"]["wrist"]["rgb"][0].cpu().numpy().copy(), extra["template"], mask,
             np.array([cols.mean() + 0.5, rows.mean() + 0.5]), extra["light_params"], extra["object_kinds"],
-            extra["object_colours"])
+            extra["object_colours"], extra["goal_image"])
 
 
 def zoom_frames(frames: Frames, low: float, high: float, seed: int = 0) -> tuple[Frames, np.ndarray]:
@@ -138,9 +153,11 @@ def run_method(matcher: TemplateMatcher, frames: Frames) -> dict:
     one matcher, one frame at a time."""
     predictions, seconds = [], []
     match = matcher.match_with_scale if matcher.estimates_scale else matcher.match_batch
-    for image, template in tqdm(zip(frames.images, frames.templates), total=len(frames), desc=matcher.name,
-                                unit="match", leave=False):
-        prepared = matcher.prepare(torch.from_numpy(template)[None])
+    for index, (image, template) in enumerate(tqdm(zip(frames.images, frames.templates), total=len(frames),
+                                                   desc=matcher.name, unit="match", leave=False)):
+        template = torch.from_numpy(template)[None]
+        prepared = (matcher.prepare_in_context(template, frames.template_contexts(slice(index, index + 1)))
+                    if matcher.uses_context else matcher.prepare(template))
         image = torch.from_numpy(image)[None]
         match(image, prepared)  # an episode's first match: fills caches kept per image size (template FFTs)
         start = time.perf_counter()
@@ -154,7 +171,9 @@ def run_method(matcher: TemplateMatcher, frames: Frames) -> dict:
 def batched_ms_per_image(matcher: DeepNCCMatcher, frames: Frames, batch: int = THROUGHPUT_BATCH) -> float:
     """Mean ms per image when ``batch`` frames (each with its own template) are matched in one call."""
     images = torch.from_numpy(frames.images[:batch])
-    prepared = matcher.prepare(torch.from_numpy(frames.templates[:batch]))
+    templates = torch.from_numpy(frames.templates[:batch])
+    prepared = (matcher.prepare_in_context(templates, frames.template_contexts(slice(batch)))
+                if matcher.uses_context else matcher.prepare(templates))
     matcher.match_batch(images, prepared)  # warm-up
     start = time.perf_counter()
     matcher.match_batch(images, prepared)

@@ -30,6 +30,11 @@ with fourth-block layers): NCC (Eq. 1) is computed on several depths of one back
   peak kept within ``margin_px`` of each place; the best verified peak is the match. A finer grid
   separates look-alikes that the first grid blurs together, and only the ambiguous frames pay for it
   (docs/design.md, "Verification").
+- **Look-alikes explained away** (``LookAlikes``, with ``prepare_in_context``). Objects that looked
+  like the target where the template was taken (its picture's best places outside the template's
+  own box) are cut out and prepared like the template; a place then scores its fused NCC less a
+  fraction of the best look-alike's fused NCC there, so a place that one of them explains better
+  than the template loses to the target.
 - **Small templates.** A tap is used only if the smallest scaled template spans at least
   ``MIN_TEMPLATE_CELLS`` of its cells on its shorter side (otherwise its NCC compares a cell or
   two); if no tap qualifies the finest one is used. A template whose shorter side is below
@@ -47,7 +52,7 @@ import torch
 import torch.nn.functional as F
 
 from pipeline.perception.backbones import BACKBONES, MultiTapExtractor
-from pipeline.perception.base import TemplateMatcher
+from pipeline.perception.base import TemplateContext, TemplateMatcher, as_image_batch
 from pipeline.perception.ncc import CENTRINGS, FeatureMapNCC, TemplateSpectra, refined_peak
 
 MIN_TEMPLATE_CELLS = 3
@@ -127,6 +132,30 @@ def template_parts(features: torch.Tensor, parts: str) -> list[tuple[torch.Tenso
             (features[..., :w // 2], (0, 0)), (features[..., w // 2:], (0, w // 2))]
 
 
+@dataclass(frozen=True)
+class LookAlikes:
+    """How look-alikes in the template's picture are explained away (module docstring).
+
+    count: look-alikes cut from the picture, its template's best fused places outside the template's
+    box (at least ``separation_px`` or a quarter of the template's shorter side apart), template-sized;
+    weight: fraction of the best look-alike's fused NCC subtracted from the template's at every place;
+    parts: what each look-alike correlates (``PARTS``; whole: a quarter of the halves' cost)."""
+    count: int = 4
+    weight: float = 0.5
+    separation_px: float = 8.0
+    parts: str = "whole"
+
+    def setting(self) -> str:
+        """A short record of these settings (datasets and runs store it)."""
+        return f"{self.count},{self.weight},{self.separation_px},{self.parts}"
+
+
+LOOK_ALIKES = LookAlikes()
+"""The ``_lookalikes`` matchers' setting. Held-out 300 realistic frames, halves: 96.0 % without, 97.7 %
+with 4 look-alikes at weight 0.5 (0.3 and 0.75: 98.0 %; 8 at 0.5: 98.0 % at 1.6x the time); hncc
+(whole): 90.0 and 95.7 % (docs/design.md, "Look-alikes explained away")."""
+
+
 DEFAULT_SCALES = tuple(round(2 ** (k / 4), 4) for k in range(-2, 3))
 """0.71, 0.84, 1, 1.19, 1.41: the realistic scenes' 0.7-1.4x in steps of 2^(1/4)."""
 
@@ -159,6 +188,8 @@ class PreparedTemplates:
     offsets: list[list[list[tuple[int, int]]]] = field(repr=False)
     verifiers: list["PreparedTemplates"] = field(default_factory=list, repr=False)
     """Per template, itself prepared at the verification's resolution (empty: no verification)."""
+    look_alikes: list["PreparedTemplates | None"] = field(default_factory=list, repr=False)
+    """Per template, its look-alikes prepared alike (``LookAlikes``; None: none found; empty: no context)."""
 
 
 class HierarchicalNCCMatcher(TemplateMatcher):
@@ -168,14 +199,15 @@ class HierarchicalNCCMatcher(TemplateMatcher):
     def __init__(self, backbone: str | MultiTapExtractor = "mobilenet_v2", weights: tuple[float, ...] | None = None,
                  centrings: tuple[str, ...] | None = None, scales: tuple[float, ...] = DEFAULT_SCALES,
                  min_template_side: int = 32, verification: Verification | None | str = "parts",
-                 parts: str = "whole", device: str | torch.device = "cpu", download: bool = False,
-                 name: str | None = None):
+                 parts: str = "whole", look_alikes: LookAlikes | None = None,
+                 device: str | torch.device = "cpu", download: bool = False, name: str | None = None):
         """backbone: a key of HIERARCHIES (its taps, weights, centrings) or a ready MultiTapExtractor;
         weights: fusion weight per tap (default: the hierarchy's, or equal); centrings: per tap,
         ``"window"`` (Eq. 1) or ``"image"`` (default: the hierarchy's, or all ``"window"``); scales:
         template resize factors; min_template_side: px below which templates and images are enlarged;
         verification: how ambiguous peaks are verified (None: never; ``"parts"``: the default of
-        ``parts``, ``PART_VERIFICATIONS``); parts: what each tap correlates (``PARTS``); name: the
+        ``parts``, ``PART_VERIFICATIONS``); parts: what each tap correlates (``PARTS``); look_alikes:
+        how ``prepare_in_context`` explains away look-alikes (None: it is ``prepare``); name: the
         matcher's name (default ``hncc_<backbone>``)."""
         if isinstance(backbone, str):
             if backbone not in HIERARCHIES:
@@ -206,6 +238,12 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         if verification is not None and (verification.candidates < 2 or verification.enlarge <= 1):
             raise ValueError(f"verification needs >= 2 candidates and enlarge > 1, got {verification}")
         self.verification = verification
+        if look_alikes is not None and (look_alikes.count < 1 or look_alikes.weight <= 0):
+            raise ValueError(f"look_alikes needs count >= 1 and weight > 0, got {look_alikes}")
+        if look_alikes is not None and look_alikes.parts not in PARTS:
+            raise ValueError(f"look_alikes' parts must be one of {PARTS}, got {look_alikes.parts!r}")
+        self.look_alikes = look_alikes
+        self.uses_context = look_alikes is not None
         self.name = name or f"hncc_{backbone.name.split('{')[0]}"
 
     @torch.inference_mode()
@@ -220,9 +258,52 @@ class HierarchicalNCCMatcher(TemplateMatcher):
                                   for template in templates]
         return prepared
 
-    def _prepared_at(self, templates: torch.Tensor, enlarge: float, centrings: tuple[str, ...]) -> PreparedTemplates:
-        """``prepare`` with templates and images enlarged by ``enlarge`` and the taps' ``centrings``,
-        without verifiers."""
+    @torch.inference_mode()
+    def prepare_in_context(self, templates: torch.Tensor, context: TemplateContext) -> PreparedTemplates:
+        """``prepare``, plus each template's look-alikes in ``context`` (``LookAlikes``), prepared at
+        the first pass's resolution and, for the verification, at its own."""
+        prepared = self.prepare(templates)
+        if self.look_alikes is None:
+            return prepared
+        pictures = as_image_batch(context.images, "context images").to(self.device)
+        if len(pictures) != prepared.count or tuple(context.boxes.shape) != (prepared.count, 4):
+            raise ValueError(f"need one context picture and one (x, y, w, h) box per template ({prepared.count}), "
+                             f"got {len(pictures)} pictures and boxes of shape {tuple(context.boxes.shape)}")
+        crops = self._look_alike_crops(pictures, context.boxes.to(self.device), prepared)
+        parts = self.look_alikes.parts
+        prepared.look_alikes = [self._prepared_at(c, prepared.enlarge, self.centrings, parts) if len(c) else None
+                                for c in crops]
+        if self.verification is not None:
+            centrings = (self.verification.centring,) * len(self.centrings)
+            for verifier, c in zip(prepared.verifiers, crops):
+                verifier.look_alikes = [self._prepared_at(c, verifier.enlarge, centrings, parts) if len(c) else None]
+        return prepared
+
+    def _look_alike_crops(self, pictures: torch.Tensor, boxes: torch.Tensor,
+                          prepared: PreparedTemplates) -> list[torch.Tensor]:
+        """Per template, (n, h, w, 3) uint8 crops of its picture, template-sized, centred on its best
+        ``LookAlikes.count`` places outside its box (shifted inside the picture where they overhang)."""
+        look_alikes = self.look_alikes
+        fused, stride = self.fused_maps(pictures, prepared)
+        h, w = prepared.template_hw
+        separation = max(look_alikes.separation_px, min(h, w) / 4)
+        height, width = pictures.shape[1:3]
+        crops = []
+        for picture, (bx, by, bw, bh), places in zip(pictures, boxes.tolist(),
+                                                     self._places(fused, stride, prepared, 2 * look_alikes.count,
+                                                                  separation)):
+            centre_x, centre_y = bx + bw / 2, by + bh / 2
+            outside = [(x, y) for x, y, _ in places if abs(x - centre_x) >= bw / 2 or abs(y - centre_y) >= bh / 2]
+            corners = [(min(max(0, round(x - w / 2)), width - w), min(max(0, round(y - h / 2)), height - h))
+                       for x, y in outside[:look_alikes.count]]
+            crops.append(torch.stack([picture[y:y + h, x:x + w] for x, y in corners]) if corners
+                         else picture.new_zeros(0, h, w, 3))
+        return crops
+
+    def _prepared_at(self, templates: torch.Tensor, enlarge: float, centrings: tuple[str, ...],
+                     parts: str | None = None) -> PreparedTemplates:
+        """``prepare`` with templates and images enlarged by ``enlarge``, the taps' ``centrings`` and
+        ``parts`` (default: the matcher's), without verifiers."""
         h, w = templates.shape[1:3]
         sizes = [(max(1, round(h * enlarge * s)), max(1, round(w * enlarge * s))) for s in self.scales]
         smallest = min(min(size) for size in sizes)
@@ -233,7 +314,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         per_tap = zip(*(self.extractor(resize_images(templates, size), taps) for size in sizes))  # [tap][scale]
         spectra, cells, offsets = [], [], []
         for k, features in zip(taps, per_tap):
-            split = [template_parts(f, self.parts) for f in features]  # [scale][part]
+            split = [template_parts(f, parts or self.parts) for f in features]  # [scale][part]
             spectra.append(TemplateSpectra([part for parts in split for part, _ in parts], centrings[k]))
             cells.append([tuple(f.shape[-2:]) for f in features])
             offsets.append([[offset for _, offset in parts] for parts in split])
@@ -244,12 +325,23 @@ class HierarchicalNCCMatcher(TemplateMatcher):
 
     @torch.inference_mode()
     def fused_maps(self, images: torch.Tensor, prepared: PreparedTemplates) -> tuple[list[torch.Tensor], int]:
-        """One fused (B, H', W') NCC map per scale on the finest used tap's grid, and that grid's stride (px)."""
+        """One fused (B, H', W') NCC map per scale on the finest used tap's grid, and that grid's stride
+        (px); with look-alikes prepared, less ``LookAlikes.weight`` x the best look-alike's map."""
         images = images.to(self.device)
         if prepared.enlarge > 1:
             images = resize_images(images, tuple(round(n * prepared.enlarge) for n in images.shape[1:3]))
         features = self.extractor(images, prepared.taps)
         maps = {k: FeatureMapNCC(f, spectra.centring) for k, f, spectra in zip(prepared.taps, features, prepared.spectra)}
+        fused, fine = self._fused(maps, prepared)
+        for b, look_alikes in enumerate(prepared.look_alikes * len(images) if prepared.count == 1 else prepared.look_alikes):
+            if look_alikes is not None:  # the look-alikes of image b's template, all at once against image b
+                theirs, _ = self._fused({k: m.select(b) for k, m in maps.items()}, look_alikes)
+                for scores, their_scores in zip(fused, theirs):
+                    scores[b] -= self.look_alikes.weight * their_scores.amax(0)
+        return fused, fine
+
+    def _fused(self, maps: dict[int, FeatureMapNCC], prepared: PreparedTemplates) -> tuple[list[torch.Tensor], int]:
+        """``fused_maps`` of the feature maps of every tap of ``prepared``, before the look-alikes."""
         strides = [self.extractor.taps[k].stride for k in prepared.taps]
         fine = min(strides)
         weights = torch.tensor([self.weights[k] for k in prepared.taps])

@@ -5,6 +5,7 @@ pixels (one cell = one pixel). Positions here are in map cells; converting to im
 caller's job.
 """
 
+import copy
 from collections.abc import Sequence
 
 import torch
@@ -157,6 +158,14 @@ class FeatureMapNCC:
             self.channel_integral = integral_image(features)  # (B, C, H+1, W+1)
         else:
             self.mean_weighted_integral = integral_image((features * self.mean).sum(1))  # (B, H+1, W+1)
+
+    def select(self, index: int) -> "FeatureMapNCC":
+        """The map of image ``index`` alone, as a batch of one (its tensors are views of these)."""
+        single = copy.copy(self)
+        for name in ("mean", "spectrum", "energy_integral", "channel_integral", "mean_weighted_integral"):
+            if hasattr(self, name):
+                setattr(single, name, getattr(self, name)[index:index + 1])
+        return single
 
     def scores(self, templates: TemplateSpectra) -> list[torch.Tensor]:
         """Per template size, the (B, H-h+1, W-w+1) NCC; a batch of one template is compared with every map."""

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from pipeline.perception.base import TemplateMatcher
+from pipeline.perception.base import TemplateContext, TemplateMatcher
 
 IOU_THRESHOLDS = np.linspace(0.0, 1.0, 21)
 FILE_PATTERN = re.compile(r"pair(\d+)_frm([12])_(.+)_(\d+)\.jpg$")
@@ -40,11 +40,21 @@ class ImagePair:
 
     def template(self) -> np.ndarray:
         """The template: ``template_image`` cut at ``template_box`` (rounded corners, clipped)."""
+        x0, y0, w, h = self.cut_box()
+        return np.ascontiguousarray(self.template_image[y0:y0 + h, x0:x0 + w])
+
+    def cut_box(self) -> tuple[int, int, int, int]:
+        """(x, y, w, h) whole px of the template as cut from ``template_image``."""
         x, y, w, h = self.template_box
         height, width = self.template_image.shape[:2]
         x0, y0 = max(0, int(round(x))), max(0, int(round(y)))
         x1, y1 = min(width, int(round(x + w))), min(height, int(round(y + h)))
-        return np.ascontiguousarray(self.template_image[y0:y1, x0:x1])
+        return x0, y0, x1 - x0, y1 - y0
+
+    def template_context(self) -> TemplateContext:
+        """The template's picture (the frm1 image) and where it was cut, as a batch of one."""
+        return TemplateContext(torch.from_numpy(self.template_image)[None],
+                               torch.tensor([self.cut_box()], dtype=torch.float32))
 
 
 def _read_box(path: Path) -> np.ndarray:
@@ -115,10 +125,10 @@ def score_matches(centres: np.ndarray, pairs: list[ImagePair]) -> dict:
 
 
 def run_on_pairs(matcher: TemplateMatcher, pairs: list[ImagePair]) -> dict:
-    """Match every pair (template prepared beforehand, one match at batch 1, timed) and score it."""
+    """Match every pair (template prepared beforehand, in its picture, one match at batch 1, timed) and score it."""
     centres, seconds = [], []
     for pair in tqdm(pairs, desc=matcher.name, unit="pair", leave=False):
-        prepared = matcher.prepare(torch.from_numpy(pair.template())[None])
+        prepared = matcher.prepare_in_context(torch.from_numpy(pair.template())[None], pair.template_context())
         image = torch.from_numpy(pair.search_image)[None]
         start = time.perf_counter()
         centres.append(matcher.match_batch(image, prepared)[0, :2].numpy())

@@ -53,7 +53,9 @@ import numpy as np
 import torch
 
 from pipeline.perception import DEFAULT_MATCHER, SCALE_MATCHER, SCALE_MATCHERS, TemplateMatcher, make_matcher
+from pipeline.perception.base import TemplateContext
 from pipeline.perception.goal_registration import GoalRegistration
+from tasks.visual_servo import TEMPLATE_BOX
 
 HALF_IMAGE_PX = 128.0
 SCALE_ACTION_DIM = 3
@@ -68,6 +70,13 @@ RELOCALISE_BELOW = 0.6
 """Registration NCC below which the match is checked against other places, and that a place must reach."""
 RELOCALISE_MARGIN = 0.1
 """How much better than the match's (NaN: -inf) a place's registration must score to replace it."""
+
+
+def goal_contexts(goal_images: torch.Tensor) -> TemplateContext:
+    """The task's templates' pictures: (B, H, W, 3) uint8 goal images, each template its centre crop
+    (``TEMPLATE_BOX``)."""
+    return TemplateContext(goal_images, torch.tensor(TEMPLATE_BOX, dtype=torch.float32,
+                                                     device=goal_images.device).expand(len(goal_images), 4))
 
 
 def default_relocalise(action_dim: int, scale_source: str = DEFAULT_SCALE_SOURCE) -> int:
@@ -199,13 +208,14 @@ class ServoStateWrapper(gym.Wrapper):
         env_idx = (options or {}).get("env_idx")
         reset = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         reset[torch.as_tensor(env_idx, device=self.device).long() if env_idx is not None else slice(None)] = True
-        self._templates = self.matcher.prepare(obs["extra"]["template"])
-        goal_match = self._match(obs["extra"]["goal_image"])
+        goal_images = obs["extra"]["goal_image"]
+        self._templates = self.matcher.prepare_in_context(obs["extra"]["template"], goal_contexts(goal_images))
+        goal_match = self._match(goal_images)
         self.desired_feature = torch.where(reset[:, None], goal_match[:, :2], self.desired_feature)
         if self.with_scale:
             self.desired_log_scale = torch.where(reset, goal_match[:, 3].log(), self.desired_log_scale)
             if self.registration is not None:
-                self._goals = self.registration.prepare(obs["extra"]["goal_image"])
+                self._goals = self.registration.prepare(goal_images)
             self._log_scale_error[reset] = 0
         self._error[reset] = 0
         self._previous_action[reset] = 0
