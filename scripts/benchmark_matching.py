@@ -165,9 +165,11 @@ def main() -> None:
     if args.zoom is not None:
         frames, zoom = zoom_frames(frames, *args.zoom, seed=args.first_seed)
     summaries, predictions, skipped = {}, {}, {}
-    for name in args.methods:
-        if (matcher := build_matcher(name, args, skipped)) is None:
-            continue
+    matchers = {name: matcher for name in args.methods if (matcher := build_matcher(name, args, skipped)) is not None}
+    if frames.goal_images is None and (needing := [name for name, m in matchers.items() if m.uses_context]):
+        sys.exit(f"benchmark_matching: {', '.join(needing)} need each template's goal image, and {args.frames} was "
+                 "saved without them (before they were kept); delete it and run again to render the frames with them")
+    for name, matcher in matchers.items():
         result = run_method(matcher, frames)
         summaries[name] = summarise(result, frames, zoom)
         if hasattr(matcher, "extractor"):

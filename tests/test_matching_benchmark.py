@@ -143,6 +143,10 @@ def test_the_benchmark_s_last_line_carries_the_host_and_the_ratio_to_pixel_ncc(t
 def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     """Rendered frames keep each template's picture; frames saved before that load without it, and a
     matcher that uses it (``uses_context``) then says to render them again."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
     from pipeline.perception import make_matcher
     from pipeline.perception.benchmark import render_frames, run_method
     from tasks.visual_servo import TEMPLATE_BOX
@@ -161,3 +165,10 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     with pytest.raises(ValueError, match="delete the frames file and run again"):
         run_method(matcher, Frames.load(tmp_path / "old.npz"))
     assert run_method(matcher, frames)["predictions"].shape == (2, 3)
+    script = Path(__file__).resolve().parents[1] / "scripts" / "benchmark_matching.py"
+    done = subprocess.run([sys.executable, str(script), "--variant", "realistic", "--scenes", "2", "--frames",
+                           str(tmp_path / "old.npz"), "--methods", "pixel_ncc", "hncc_mobilenet_v2_lookalikes",
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True)
+    assert done.returncode != 0 and "Traceback" not in done.stderr  # refused before any method runs, in one line
+    assert "hncc_mobilenet_v2_lookalikes need each template's goal image" in done.stderr
+    assert not (tmp_path / "out" / "results.json").exists()
