@@ -8,6 +8,7 @@ import torch
 
 from pipeline.data.collect import PROBE_ACTION, DartExpert
 from pipeline.expert import MinkExpert
+from pipeline.perception.base import TemplateMatcher
 from pipeline.perception.servo_state import state_layout
 from pipeline.rl.augment import image_error_pairs, rotate_image_errors
 from pipeline.rl.buffer import Batch
@@ -199,8 +200,8 @@ def test_bad_mount_arguments_raise_clear_errors(kwargs, message):
         gym.make(ENV_ID, **kwargs)
 
 
-class _FixedMatcher:
-    """A stand-in with the matcher interface that reports the simulator's true target pixel."""
+class _FixedMatcher(TemplateMatcher):
+    """A stand-in matcher that reports the simulator's true target pixel."""
     name, estimates_scale = "true_pixel", False
 
     def __init__(self, task):
