@@ -17,6 +17,7 @@ FFTs per image size from its first match on).
 import json
 import time
 from dataclasses import dataclass, fields
+from typing import Any
 from pathlib import Path
 
 import cv2
@@ -66,6 +67,13 @@ class Frames:
             raise ValueError("these frames were saved without their goal images (before they were kept); "
                              "delete the frames file and run again to render it with them")
         return goal_contexts(torch.from_numpy(self.goal_images[frames]))
+
+    def prepared_templates(self, matcher: TemplateMatcher, frames: slice) -> Any:
+        """The ``frames``' templates prepared by ``matcher``, in their goal images if it uses them."""
+        templates = torch.from_numpy(self.templates[frames])
+        if matcher.uses_context:
+            return matcher.prepare_in_context(templates, self.template_contexts(frames))
+        return matcher.prepare(templates)
 
     def __len__(self) -> int:
         return len(self.seeds)
@@ -153,11 +161,8 @@ def run_method(matcher: TemplateMatcher, frames: Frames) -> dict:
     one matcher, one frame at a time."""
     predictions, seconds = [], []
     match = matcher.match_with_scale if matcher.estimates_scale else matcher.match_batch
-    for index, (image, template) in enumerate(tqdm(zip(frames.images, frames.templates), total=len(frames),
-                                                   desc=matcher.name, unit="match", leave=False)):
-        template = torch.from_numpy(template)[None]
-        prepared = (matcher.prepare_in_context(template, frames.template_contexts(slice(index, index + 1)))
-                    if matcher.uses_context else matcher.prepare(template))
+    for index, image in enumerate(tqdm(frames.images, desc=matcher.name, unit="match", leave=False)):
+        prepared = frames.prepared_templates(matcher, slice(index, index + 1))
         image = torch.from_numpy(image)[None]
         match(image, prepared)  # an episode's first match: fills caches kept per image size (template FFTs)
         start = time.perf_counter()
@@ -171,9 +176,7 @@ def run_method(matcher: TemplateMatcher, frames: Frames) -> dict:
 def batched_ms_per_image(matcher: DeepNCCMatcher, frames: Frames, batch: int = THROUGHPUT_BATCH) -> float:
     """Mean ms per image when ``batch`` frames (each with its own template) are matched in one call."""
     images = torch.from_numpy(frames.images[:batch])
-    templates = torch.from_numpy(frames.templates[:batch])
-    prepared = (matcher.prepare_in_context(templates, frames.template_contexts(slice(batch)))
-                if matcher.uses_context else matcher.prepare(templates))
+    prepared = frames.prepared_templates(matcher, slice(batch))
     matcher.match_batch(images, prepared)  # warm-up
     start = time.perf_counter()
     matcher.match_batch(images, prepared)

@@ -243,7 +243,6 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         if look_alikes is not None and look_alikes.parts not in PARTS:
             raise ValueError(f"look_alikes' parts must be one of {PARTS}, got {look_alikes.parts!r}")
         self.look_alikes = look_alikes
-        self.uses_context = look_alikes is not None
         self.name = name or f"hncc_{backbone.name.split('{')[0]}"
 
     @torch.inference_mode()
@@ -257,6 +256,10 @@ class HierarchicalNCCMatcher(TemplateMatcher):
             prepared.verifiers = [self._prepared_at(template[None], enlarge * self.verification.enlarge, centrings)
                                   for template in templates]
         return prepared
+
+    @property
+    def uses_context(self) -> bool:
+        return self.look_alikes is not None
 
     @torch.inference_mode()
     def prepare_in_context(self, templates: torch.Tensor, context: TemplateContext) -> PreparedTemplates:
