@@ -336,20 +336,28 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         features = self.extractor(images, prepared.taps)
         maps = {k: FeatureMapNCC(f, spectra.centring) for k, f, spectra in zip(prepared.taps, features, prepared.spectra)}
         fused, fine = self._fused(maps, prepared)
-        for b, look_alikes in enumerate(prepared.look_alikes * len(images) if prepared.count == 1 else prepared.look_alikes):
-            if look_alikes is not None:  # the look-alikes of image b's template, all at once against image b
-                theirs, _ = self._fused({k: m.select(b) for k, m in maps.items()}, look_alikes)
-                for scores, their_scores in zip(fused, theirs):
-                    scores[b] -= self.look_alikes.weight * their_scores.amax(0)
+        if prepared.count == 1 and prepared.look_alikes and prepared.look_alikes[0] is not None:
+            look_alikes = prepared.look_alikes[0]  # one template's look-alikes, each against every image at once
+            theirs, _ = self._fused(maps, look_alikes, all_pairs=True)
+            for scores, their_scores in zip(fused, theirs):
+                scores -= self.look_alikes.weight * their_scores.view(look_alikes.count, *scores.shape).amax(0)
+        elif prepared.count > 1:
+            for b, look_alikes in enumerate(prepared.look_alikes):
+                if look_alikes is not None:  # the look-alikes of image b's template, all at once against image b
+                    theirs, _ = self._fused({k: m.select(b) for k, m in maps.items()}, look_alikes, all_pairs=True)
+                    for scores, their_scores in zip(fused, theirs):
+                        scores[b] -= self.look_alikes.weight * their_scores.amax(0)
         return fused, fine
 
-    def _fused(self, maps: dict[int, FeatureMapNCC], prepared: PreparedTemplates) -> tuple[list[torch.Tensor], int]:
-        """``fused_maps`` of the feature maps of every tap of ``prepared``, before the look-alikes."""
+    def _fused(self, maps: dict[int, FeatureMapNCC], prepared: PreparedTemplates,
+               all_pairs: bool = False) -> tuple[list[torch.Tensor], int]:
+        """``fused_maps`` of the feature maps of every tap of ``prepared``, before the look-alikes
+        (``all_pairs``: every template against every map, ``FeatureMapNCC.scores``)."""
         strides = [self.extractor.taps[k].stride for k in prepared.taps]
         fine = min(strides)
         weights = torch.tensor([self.weights[k] for k in prepared.taps])
         weights = (weights / weights.sum()).tolist()
-        scores = [_best_part(maps[k].scores(spectra), maps[k].size, cells, offsets)  # [tap][scale]
+        scores = [_best_part(maps[k].scores(spectra, all_pairs), maps[k].size, cells, offsets)  # [tap][scale]
                   for k, spectra, cells, offsets in zip(prepared.taps, prepared.spectra, prepared.cells, prepared.offsets)]
         finest = strides.index(fine)
         fused = []

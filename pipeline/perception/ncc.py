@@ -11,10 +11,6 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-PRODUCT_CHUNK = 5
-"""Template sizes multiplied with an image spectrum at once (``FeatureMapNCC.scores``): one product
-over a stack is faster than one per size, until its temporary spills the cache - 20 sizes of a
-144-channel 64 x 64 map (48 MB) took 47 ms at once and 8 ms in chunks of 5 (1 thread)."""
 FLAT_WINDOW_EPS = 1e-6
 """A window whose centred energy is below this fraction of the template's gets a score near 0."""
 
@@ -103,8 +99,8 @@ less) active than the template's also scores lower (a centred cosine similarity)
 class TemplateSpectra:
     """Templates ready for ``FeatureMapNCC``, at one or more sizes (the scales of one template
     batch): their FFTs per map size, computed on first use and kept (templates are fixed over an
-    episode, the map size too) and stacked over the sizes, so one image is compared with every
-    size in one product; and their energies.
+    episode, the map size too) and laid out so that one image is compared with every size in one
+    batched matrix product; and their energies.
 
     templates: (B, C, h, w) or a sequence of (B, C, h_s, w_s), the same B and C. ``"window"``
     centring keeps the templates minus their own channel means; ``"image"`` keeps them raw with
@@ -115,6 +111,7 @@ class TemplateSpectra:
             raise ValueError(f"centring must be one of {CENTRINGS}, got {centring!r}")
         templates = [t.float() for t in ([templates] if isinstance(templates, torch.Tensor) else templates)]
         self.centring = centring
+        self.count = templates[0].shape[0]
         self.shapes = [tuple(t.shape[-2:]) for t in templates]
         if centring == "window":
             self.values = [t - t.mean((2, 3), keepdim=True) for t in templates]
@@ -125,11 +122,14 @@ class TemplateSpectra:
         self._spectra: dict[tuple[int, int], torch.Tensor] = {}
 
     def conjugate_spectra(self, size: tuple[int, int]) -> torch.Tensor:
-        """Complex conjugates of the rfft2 of the zero-padded templates at map size (H, W) ->
-        (sizes, B, C, H, W // 2 + 1), materialised (a lazy ``conj()`` makes every product 1.5x
-        slower) and stacked (one product over the stack is 3x faster than one per size)."""
+        """Complex conjugates of the rfft2 of the zero-padded templates at map size (H, W), frequency
+        first: (H * (W // 2 + 1), B, sizes, C) contiguous, so each frequency's templates are one
+        (sizes, C) matrix. A channel-summed elementwise product instead wrote a (sizes, B, C, H, W // 2 + 1)
+        temporary per image: freshly allocated memory at 2-3 GB/s here, 1.6x slower per match."""
         if size not in self._spectra:
-            self._spectra[size] = torch.stack([torch.fft.rfft2(v, s=size) for v in self.values]).conj().resolve_conj()
+            spectra = torch.stack([torch.fft.rfft2(v, s=size) for v in self.values])  # (sizes, B, C, H, W')
+            sizes, count, channels = spectra.shape[:3]
+            self._spectra[size] = spectra.conj().permute(3, 4, 1, 0, 2).reshape(-1, count, sizes, channels).contiguous()
         return self._spectra[size]
 
 
@@ -138,10 +138,10 @@ class FeatureMapNCC:
 
     With ``"window"`` centring the same quantity as ``ncc_map`` (Eq. 1), organised so that the map's
     FFT and its summed-area tables are computed once per image and shared by every template size:
-    the numerators of all sizes are one channel-summed product of spectra and one batched inverse
-    FFT, the window sums and energies are four look-ups per size in the summed-area tables (float64:
-    in float32 a 640x360 map's corner sums lose the window sums of small templates, and flat
-    windows cancel into noise).
+    the numerators of all sizes are one batched matrix product of spectra (per frequency, templates x
+    channels times channels x images) and one batched inverse FFT, the window sums and energies are
+    four look-ups per size in the summed-area tables (float64: in float32 a 640x360 map's corner sums
+    lose the window sums of small templates, and flat windows cancel into noise).
     ``"image"`` centring (see ``CENTRINGS``) needs only single-channel tables: with the map centred
     by its channel means mu, sum (x - mu)(t - mu) = x~ * t - sum_c mu_c (window sum of x~_c)."""
 
@@ -152,51 +152,83 @@ class FeatureMapNCC:
         features = features.float().contiguous()  # a cropped channels-last map is 5x slower to reduce
         self.mean = features.mean((2, 3), keepdim=True)
         features = features - self.mean
-        self.spectrum = torch.fft.rfft2(features)
+        spectrum = torch.fft.rfft2(features)  # (B, C, H, W')
+        self.spectrum = spectrum.permute(2, 3, 0, 1).reshape(-1, *spectrum.shape[:2]).contiguous()  # (H W', B, C)
         self.energy_integral = integral_image(features.square().sum(1))  # (B, H+1, W+1)
         if centring == "window":
             self.channel_integral = integral_image(features)  # (B, C, H+1, W+1)
         else:
             self.mean_weighted_integral = integral_image((features * self.mean).sum(1))  # (B, H+1, W+1)
+        self._windows: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor | None]] = {}
+
+    @property
+    def count(self) -> int:
+        return self.mean.shape[0]
 
     def select(self, index: int) -> "FeatureMapNCC":
         """The map of image ``index`` alone, as a batch of one (its tensors are views of these)."""
         single = copy.copy(self)
-        for name in ("mean", "spectrum", "energy_integral", "channel_integral", "mean_weighted_integral"):
+        for name in ("mean", "energy_integral", "channel_integral", "mean_weighted_integral"):
             if hasattr(self, name):
                 setattr(single, name, getattr(self, name)[index:index + 1])
+        single.spectrum = self.spectrum[:, index:index + 1]
+        single._windows = {}
         return single
 
-    def scores(self, templates: TemplateSpectra) -> list[torch.Tensor]:
-        """Per template size, the (B, H-h+1, W-w+1) NCC; a batch of one template is compared with every map."""
+    def scores(self, templates: TemplateSpectra, all_pairs: bool = False) -> list[torch.Tensor]:
+        """Per template size, the (B, H-h+1, W-w+1) NCC: template b with map b, or a batch of one
+        template with every map. ``all_pairs``: every template with every map, (T * B, H-h+1, W-w+1),
+        template-major (entry t * B + b)."""
         if templates.centring != self.centring:
             raise ValueError(f"templates prepared for {templates.centring!r} centring, map for {self.centring!r}")
+        if templates.count == 1 or (templates.count == self.count and not all_pairs):
+            pairs = self.count
+        elif all_pairs:
+            pairs = templates.count * self.count
+        else:
+            raise ValueError(f"{templates.count} templates cannot be paired with {self.count} maps")
         height, width = self.size
-        correlations = torch.cat([torch.fft.irfft2((self.spectrum * chunk).sum(2), s=self.size)
-                                  for chunk in templates.conjugate_spectra(self.size).split(PRODUCT_CHUNK)])
+        correlations = torch.fft.irfft2(self._products(templates, all_pairs), s=self.size)  # (sizes, pairs, H, W)
+        per_map = (pairs // self.count, self.count)  # pairs = templates x maps (templates 1 where paired)
         mean = self.mean.double()[:, :, 0, 0]  # (B, C)
-        windows = {}  # per window shape: its centred energy and, for "image" centring, the numerator's correction
         scores = []
         for k, (h, w) in enumerate(templates.shapes):
-            if (h, w) not in windows:  # template halves share shapes: each shape's window sums are taken once
-                windows[h, w] = self._window_terms(h, w)
-            window_energy, correction = windows[h, w]
-            numerator = correlations[k, :, :height - h + 1, :width - w + 1]
+            window_energy, correction = self._window_terms(h, w)  # (B, ...): broadcast over the templates
+            numerator = correlations[k, :, :height - h + 1, :width - w + 1].reshape(*per_map, height - h + 1, -1)
+            square_sums = templates.square_sums[k].view(-1, 1) if all_pairs else templates.square_sums[k]
             if self.centring == "window":
-                template_energy = templates.square_sums[k]
+                template_energy = square_sums
             else:
                 numerator = numerator - correction
-                template_energy = (templates.square_sums[k] - 2 * (mean * templates.channel_sums[k]).sum(1)
-                                   + h * w * mean.square().sum(1))
-            template_energy = template_energy[:, None, None]
+                channel_sums = templates.channel_sums[k][:, None] if all_pairs else templates.channel_sums[k]
+                template_energy = square_sums - 2 * (mean * channel_sums).sum(-1) + h * w * mean.square().sum(1)
+            template_energy = template_energy[..., None, None]
             floor = FLAT_WINDOW_EPS * template_energy
-            scores.append((numerator / torch.sqrt(window_energy.clamp_min(0).maximum(floor) * template_energy)).float())
+            ncc = numerator / torch.sqrt(window_energy.clamp_min(0).maximum(floor) * template_energy)
+            scores.append(ncc.float().flatten(0, 1))
         return scores
+
+    def _products(self, templates: TemplateSpectra, all_pairs: bool) -> torch.Tensor:
+        """The channel-summed products of the maps' and the templates' spectra, (sizes, pairs, H, W // 2 + 1)
+        in the order of ``scores``."""
+        spectra = templates.conjugate_spectra(self.size)  # (F, T, sizes, C)
+        frequencies, count, sizes, channels = spectra.shape
+        if count == self.count and not all_pairs and count > 1:  # template b with map b: one product per (f, b)
+            products = torch.bmm(spectra.view(-1, sizes, channels), self.spectrum.reshape(-1, channels, 1))
+            products = products.view(frequencies, count, sizes).permute(2, 1, 0)  # (sizes, B, F)
+        else:  # every template with every map: per frequency (T sizes, C) x (C, B)
+            products = torch.bmm(spectra.view(frequencies, -1, channels), self.spectrum.transpose(1, 2))
+            products = products.view(frequencies, count, sizes, self.count).permute(2, 1, 3, 0)  # (sizes, T, B, F)
+        return products.reshape(sizes, -1, self.size[0], self.size[1] // 2 + 1)
 
     def _window_terms(self, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor | None]:
         """For every h x w window (cells): its centred energy (B, H-h+1, W-w+1) and, with ``"image"``
-        centring, the window sum of sum_c mu_c x~_c that the numerator subtracts (None otherwise)."""
-        energy = window_sum(self.energy_integral, h, w)
-        if self.centring == "window":
-            return energy - window_sum(self.channel_integral, h, w).square().sum(1) / (h * w), None
-        return energy, window_sum(self.mean_weighted_integral, h, w)
+        centring, the window sum of sum_c mu_c x~_c that the numerator subtracts (None otherwise). Kept
+        per shape: template halves share shapes, and a template's look-alikes have its own."""
+        if (h, w) not in self._windows:
+            energy = window_sum(self.energy_integral, h, w)
+            if self.centring == "window":
+                self._windows[h, w] = energy - window_sum(self.channel_integral, h, w).square().sum(1) / (h * w), None
+            else:
+                self._windows[h, w] = energy, window_sum(self.mean_weighted_integral, h, w)
+        return self._windows[h, w]
