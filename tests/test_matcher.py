@@ -145,6 +145,25 @@ def test_cached_spectrum_ncc_equals_ncc_map():
         torch.testing.assert_close(scores, ncc_map(features, kernels), atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("centring", ["window", "image"])
+def test_all_pairs_ncc_compares_every_template_with_every_map(centring):
+    """``all_pairs`` (the look-alikes against every verification crop at once) equals each template
+    scored against each map alone; templates that cannot be paired with the maps are refused."""
+    generator = torch.Generator().manual_seed(3)
+    features = torch.rand(2, 5, 30, 34, generator=generator)
+    templates = [torch.rand(3, 5, 6, 8, generator=generator), torch.rand(3, 5, 9, 7, generator=generator)]
+    maps = FeatureMapNCC(features, centring)
+    together = maps.scores(TemplateSpectra(templates, centring), all_pairs=True)
+    for size, scores in enumerate(together):
+        assert scores.shape[0] == 3 * 2
+        for t in range(3):
+            for b in range(2):
+                alone = maps.select(b).scores(TemplateSpectra(templates[size][t:t + 1], centring))[0][0]
+                torch.testing.assert_close(scores[t * 2 + b], alone, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="cannot be paired"):
+        maps.scores(TemplateSpectra(templates, centring))
+
+
 def test_window_ncc_keeps_small_windows_exact_on_a_large_map():
     """A KTM-sized map (stem grid of a 1280x720 photo) with a bright half: the summed-area tables
     must keep a 5x5 window's sums (float32 tables moved a KTM match by 197 px)."""
