@@ -54,6 +54,7 @@ import torch.nn.functional as F
 from pipeline.perception.backbones import BACKBONES, MultiTapExtractor
 from pipeline.perception.base import TemplateContext, TemplateMatcher, as_image_batch
 from pipeline.perception.ncc import CENTRINGS, FeatureMapNCC, TemplateSpectra, refined_peak
+from pipeline.perception.threads import one_thread
 
 MIN_TEMPLATE_CELLS = 3
 
@@ -361,10 +362,11 @@ class HierarchicalNCCMatcher(TemplateMatcher):
                   for k, spectra, cells, offsets in zip(prepared.taps, prepared.spectra, prepared.cells, prepared.offsets)]
         finest = strides.index(fine)
         fused = []
-        for scale in range(len(prepared.sizes)):
-            size = scores[finest][scale].shape[-2:]
-            fused.append(sum(weight * _on_fine_grid(tap_scores[scale], stride // fine, size)
-                             for weight, tap_scores, stride in zip(weights, scores, strides)))
+        with one_thread():
+            for scale in range(len(prepared.sizes)):
+                size = scores[finest][scale].shape[-2:]
+                fused.append(sum(weight * _on_fine_grid(tap_scores[scale], stride // fine, size)
+                                 for weight, tap_scores, stride in zip(weights, scores, strides)))
         return fused, fine
 
     def match_with_scale(self, images, templates) -> torch.Tensor:
@@ -389,6 +391,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
                   for kept in self._places(fused, stride, prepared, count, separation)] if count else []
         return matches.float().to(images.device), places
 
+    @one_thread()
     def _peaks(self, fused: list[torch.Tensor], stride: int, prepared: PreparedTemplates) -> torch.Tensor:
         """Each scale's refined peak in the caller's px: (B, scales, 3) x, y, score."""
         peaks = []
@@ -405,6 +408,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         sigma = _refined_scale(peaks[..., 2], best, log_scale).exp()
         return torch.cat([peaks[index, best], sigma[:, None]], -1)
 
+    @one_thread()
     def _places(self, fused: list[torch.Tensor], stride: int, prepared: PreparedTemplates, count: int,
                 separation_px: float) -> list[list[tuple[float, float, float]]]:
         """Per image, up to ``count`` places (x, y in the caller's px, fused score), best first, each a
@@ -512,6 +516,7 @@ def _centre_px(row: torch.Tensor, col: torch.Tensor, stride: int, size: tuple[in
     return (col * stride + size[1] / 2) / enlarge, (row * stride + size[0] / 2) / enlarge
 
 
+@one_thread()
 def _best_part(part_scores: list[torch.Tensor], map_size: tuple[int, int], cells: list[tuple[int, int]],
                offsets: list[list[tuple[int, int]]]) -> list[torch.Tensor]:
     """Per scale, the best part's score at every place of the whole template, (B, H - h + 1, W - w + 1)

@@ -11,10 +11,13 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
+from pipeline.perception.threads import one_thread
+
 FLAT_WINDOW_EPS = 1e-6
 """A window whose centred energy is below this fraction of the template's gets a score near 0."""
 
 
+@one_thread()
 def integral_image(x: torch.Tensor) -> torch.Tensor:
     """float64 summed-area table of x (..., H, W) -> (..., H+1, W+1), zero first row and column.
 
@@ -64,6 +67,7 @@ def ncc_map(features: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
     return (numerator / torch.sqrt(window_energy.clamp_min(0).maximum(floor) * template_energy)).float()
 
 
+@one_thread()
 def refined_peak(scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Peak of each (B, H, W) score map with sub-cell refinement: (row, col, score), each (B,).
 
@@ -187,14 +191,20 @@ class FeatureMapNCC:
             pairs = templates.count * self.count
         else:
             raise ValueError(f"{templates.count} templates cannot be paired with {self.count} maps")
-        height, width = self.size
         correlations = torch.fft.irfft2(self._products(templates, all_pairs), s=self.size)  # (sizes, pairs, H, W)
-        per_map = (pairs // self.count, self.count)  # pairs = templates x maps (templates 1 where paired)
+        return self._normalised(correlations, templates, all_pairs, pairs // self.count)
+
+    @one_thread()
+    def _normalised(self, correlations: torch.Tensor, templates: TemplateSpectra, all_pairs: bool,
+                    per_map: int) -> list[torch.Tensor]:
+        """``scores`` from the correlations (sizes, pairs, H, W), ``per_map`` templates per map."""
+        height, width = self.size
         mean = self.mean.double()[:, :, 0, 0]  # (B, C)
         scores = []
         for k, (h, w) in enumerate(templates.shapes):
             window_energy, correction = self._window_terms(h, w)  # (B, ...): broadcast over the templates
-            numerator = correlations[k, :, :height - h + 1, :width - w + 1].reshape(*per_map, height - h + 1, -1)
+            numerator = correlations[k, :, :height - h + 1, :width - w + 1].reshape(per_map, self.count,
+                                                                                    height - h + 1, -1)
             square_sums = templates.square_sums[k].view(-1, 1) if all_pairs else templates.square_sums[k]
             if self.centring == "window":
                 template_energy = square_sums
