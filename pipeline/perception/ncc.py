@@ -185,32 +185,29 @@ class FeatureMapNCC:
         template-major (entry t * B + b)."""
         if templates.centring != self.centring:
             raise ValueError(f"templates prepared for {templates.centring!r} centring, map for {self.centring!r}")
-        if templates.count == 1 or (templates.count == self.count and not all_pairs):
-            pairs = self.count
-        elif all_pairs:
-            pairs = templates.count * self.count
-        else:
+        paired = templates.count > 1 and not all_pairs  # template b with map b; else every template with every map
+        if paired and templates.count != self.count:
             raise ValueError(f"{templates.count} templates cannot be paired with {self.count} maps")
-        correlations = torch.fft.irfft2(self._products(templates, all_pairs), s=self.size)  # (sizes, pairs, H, W)
-        return self._normalised(correlations, templates, all_pairs, pairs // self.count)
+        correlations = torch.fft.irfft2(self._products(templates, paired), s=self.size)  # (sizes, pairs, H, W)
+        return self._normalised(correlations, templates, paired)
 
     @one_thread()
-    def _normalised(self, correlations: torch.Tensor, templates: TemplateSpectra, all_pairs: bool,
-                    per_map: int) -> list[torch.Tensor]:
-        """``scores`` from the correlations (sizes, pairs, H, W), ``per_map`` templates per map."""
+    def _normalised(self, correlations: torch.Tensor, templates: TemplateSpectra, paired: bool) -> list[torch.Tensor]:
+        """``scores`` from the correlations (sizes, pairs, H, W)."""
         height, width = self.size
+        per_map = correlations.shape[1] // self.count  # templates compared with each map
         mean = self.mean.double()[:, :, 0, 0]  # (B, C)
         scores = []
         for k, (h, w) in enumerate(templates.shapes):
             window_energy, correction = self._window_terms(h, w)  # (B, ...): broadcast over the templates
             numerator = correlations[k, :, :height - h + 1, :width - w + 1].reshape(per_map, self.count,
                                                                                     height - h + 1, -1)
-            square_sums = templates.square_sums[k].view(-1, 1) if all_pairs else templates.square_sums[k]
+            square_sums = templates.square_sums[k] if paired else templates.square_sums[k].view(-1, 1)
             if self.centring == "window":
                 template_energy = square_sums
             else:
                 numerator = numerator - correction
-                channel_sums = templates.channel_sums[k][:, None] if all_pairs else templates.channel_sums[k]
+                channel_sums = templates.channel_sums[k] if paired else templates.channel_sums[k][:, None]
                 template_energy = square_sums - 2 * (mean * channel_sums).sum(-1) + h * w * mean.square().sum(1)
             template_energy = template_energy[..., None, None]
             floor = FLAT_WINDOW_EPS * template_energy
@@ -218,12 +215,12 @@ class FeatureMapNCC:
             scores.append(ncc.float().flatten(0, 1))
         return scores
 
-    def _products(self, templates: TemplateSpectra, all_pairs: bool) -> torch.Tensor:
+    def _products(self, templates: TemplateSpectra, paired: bool) -> torch.Tensor:
         """The channel-summed products of the maps' and the templates' spectra, (sizes, pairs, H, W // 2 + 1)
         in the order of ``scores``."""
         spectra = templates.conjugate_spectra(self.size)  # (F, T, sizes, C)
         frequencies, count, sizes, channels = spectra.shape
-        if count == self.count and not all_pairs and count > 1:  # template b with map b: one product per (f, b)
+        if paired:  # template b with map b: one product per (f, b)
             products = torch.bmm(spectra.view(-1, sizes, channels), self.spectrum.reshape(-1, channels, 1))
             products = products.view(frequencies, count, sizes).permute(2, 1, 0)  # (sizes, B, F)
         else:  # every template with every map: per frequency (T sizes, C) x (C, B)
