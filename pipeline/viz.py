@@ -14,6 +14,7 @@ import numpy as np  # noqa: E402
 
 if TYPE_CHECKING:
     from pipeline.perception.goal_registration import RegistrationCurve
+    from pipeline.perception.hierarchical import MatchExplanation
 
 
 def _saved(fig, path: Path, dpi: int = 110) -> Path:
@@ -87,6 +88,60 @@ def save_registration_views(path: Path, views: Sequence[tuple[str, "Registration
     if title:
         fig.suptitle(title, fontsize=9)
     return _saved(fig, path)
+
+
+HALF_SPANS = {"whole": (0, 1, 0, 1), "top": (0, 0.5, 0, 1), "bottom": (0.5, 1, 0, 1), "left": (0, 1, 0, 0.5),
+              "right": (0, 1, 0.5, 1)}
+"""Each ``hierarchical.PART_NAMES`` part as fractions (top, bottom, left, right) of the template's box."""
+
+
+def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -> Path:
+    """One row per match explained (``HierarchicalNCCMatcher.explain``). Each row is a dict with
+    ``goal_image``, ``template_box`` (x, y, w, h px in it), ``image``, ``explanation`` and optionally
+    ``target_mask`` (bool (H, W)) and ``label``. Left: the goal picture, the template's box in yellow and the
+    look-alikes cut out in red, each with its fused NCC at the match. Right: the image, the matched box
+    (the template's size times sigma) with the part that scored it on the finest tap shaded, the
+    target's outline in yellow; the title lists each tap's best part and its NCC."""
+    from matplotlib.patches import Rectangle
+
+    fig, axes = plt.subplots(len(rows), 2, figsize=(7.2, 3.3 * len(rows)), squeeze=False)
+    for (goal_ax, image_ax), row in zip(axes, rows):
+        explanation = row["explanation"]
+        bx, by, bw, bh = row["template_box"]
+        goal_ax.imshow(row["goal_image"])
+        goal_ax.add_patch(Rectangle((bx, by), bw, bh, fill=False, ec="yellow", lw=1.5))
+        for k, ((x, y, w, h), score) in enumerate(zip(explanation.look_alike_boxes, explanation.look_alike_scores)):
+            goal_ax.add_patch(Rectangle((x, y), w, h, fill=False, ec="red", lw=1.2))
+            goal_ax.text(x, y - 1, f"{k + 1}: {score:.2f}", color="white", fontsize=6, va="bottom",
+                         bbox=dict(fc="red", alpha=0.7, pad=0.5, lw=0))
+        goal_ax.set_title("goal picture: template (yellow), look-alikes cut out (red)\n"
+                          "with their fused NCC at the match", fontsize=7)
+        image = row["image"]
+        image_ax.imshow(image, extent=(0, image.shape[1], image.shape[0], 0))
+        if row.get("target_mask") is not None:
+            height, width = row["target_mask"].shape
+            image_ax.contour(np.arange(width) + 0.5, np.arange(height) + 0.5, row["target_mask"], levels=[0.5],
+                             colors="yellow", linewidths=0.6)
+        x, y, score, sigma = explanation.match
+        w, h = bw * sigma, bh * sigma
+        left, top = x - w / 2, y - h / 2
+        image_ax.add_patch(Rectangle((left, top), w, h, fill=False, ec="cyan", lw=1.5))
+        best = explanation.best_parts()
+        finest = next(iter(best.values()))
+        t0, t1, l0, l1 = HALF_SPANS[finest]
+        image_ax.add_patch(Rectangle((left + l0 * w, top + t0 * h), (l1 - l0) * w, (t1 - t0) * h, color="cyan",
+                                     alpha=0.3, lw=0))
+        taps = ", ".join(f"{tap}: {part} {max(explanation.part_scores[tap]):.2f}" for tap, part in best.items())
+        image_ax.set_title(f"{row.get('label', '')} match {score:.2f}, sigma {sigma:.2f}\n"
+                           f"best part per tap: {taps}", fontsize=7)
+        image_ax.set_xlim(0, image.shape[1])
+        image_ax.set_ylim(image.shape[0], 0)
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    if title:
+        axes[0, 0].set_title(f"{title}\n{axes[0, 0].get_title()}", fontsize=7)
+    return _saved(fig, path, dpi=90)
 
 
 def pick_frames(num_frames: int, count: int = 6, include: Sequence[int] = ()) -> list[int]:

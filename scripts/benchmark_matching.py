@@ -5,8 +5,9 @@
     python scripts/benchmark_matching.py --variant realistic     # the task's realistic scenes
     python scripts/benchmark_matching.py --pairs ../shared/data/KTMdata   # real image pairs
 
-Scenes: writes results.json, table.md, examples.png and config.json into --out (see
-``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
+Scenes: writes results.json, table.md, examples.png, config.json and, per hncc_* method,
+explained_NAME.png (the look-alikes cut out of each goal picture and the part of the template that
+scored the match, on misses and hits) into --out (see ``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
 {"methods": {NAME: {"match_rate": ..., "ms_per_match": ... (median), "ms_per_match_mean": ...}}, "host": ...}.
 Real pairs (``--pairs``, see ``pipeline.perception.real_pairs``): writes results.json, success.png
 and config.json; prints the success AUC over IoU thresholds 0, 0.05, ..., 1, the centre-in-box rate
@@ -36,9 +37,11 @@ import cv2  # noqa: E402
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-from pipeline.perception import MATCHER_NAMES, MatcherName, TemplateMatcher, make_matcher  # noqa: E402
-from pipeline.perception.benchmark import (Frames, batched_ms_per_image, example_grid, markdown_table,  # noqa: E402
-                                           render_frames, run_method, summarise, write_json, zoom_frames)
+from pipeline.perception import (MATCHER_NAMES, HierarchicalNCCMatcher, MatcherName, TemplateMatcher,  # noqa: E402
+                                 make_matcher)
+from pipeline.perception.benchmark import (Frames, batched_ms_per_image, example_grid, explained_grid,  # noqa: E402
+                                           markdown_table, render_frames, run_method, summarise, write_json,
+                                           zoom_frames)
 from pipeline.perception.real_pairs import load_pairs, run_on_pairs, success_plot  # noqa: E402
 from pipeline.perception.weights import MissingWeightsError  # noqa: E402
 from tasks import Variant  # noqa: E402
@@ -128,6 +131,17 @@ def with_ratio_to_pixel_ncc(methods: dict) -> dict:
     return {n: m | {"ms_vs_pixel_ncc": round(m["ms_per_match"] / base, 2)} for n, m in methods.items()}
 
 
+def slow_on_pairs_note(matcher: TemplateMatcher) -> str | None:
+    """What to expect before a scale-searching, verifying hncc matcher runs on real photographs (up to
+    1280 x 720 px: a median 2.2 s per KTM pair at 1 thread here, stop 31), and the faster setting."""
+    if not isinstance(matcher, HierarchicalNCCMatcher) or not matcher.estimates_scale or matcher.verification is None:
+        return None
+    return (f"note: {matcher.name} searches {len(matcher.scales)} scales and verifies ambiguous peaks: on the KTM "
+            "photographs that took a median 2.2 s per pair at 1 thread (the 200 pairs about 12 min); "
+            "--hncc-scales 1.0 --no-hncc-verify took 0.46 s and scored higher there (docs/design.md, "
+            "'Real image pairs')")
+
+
 def main_pairs(args, config: dict) -> None:
     """The real-pair benchmark (``--pairs``)."""
     pairs = load_pairs(args.pairs)
@@ -135,6 +149,8 @@ def main_pairs(args, config: dict) -> None:
     for name in args.methods:
         if (matcher := build_matcher(name, args, skipped)) is None:
             continue
+        if (note := slow_on_pairs_note(matcher)) is not None:
+            print(note, file=sys.stderr)
         results[name] = run_on_pairs(matcher, pairs)
         methods[name] = {k: round(results[name][k], 4 if k != "ms_per_match" else 2)
                          for k in ("auc", "hit_rate", "ms_per_match")}
@@ -184,6 +200,9 @@ def main() -> None:
     print(table)
     cnn_first = sorted(predictions, key=lambda n: not n.startswith(DEEP_PREFIXES))
     example_grid(frames, {n: predictions[n] for n in cnn_first}, args.out / "examples.png", args.examples)
+    for name, matcher in matchers.items():
+        if isinstance(matcher, HierarchicalNCCMatcher):
+            explained_grid(matcher, frames, predictions[name], args.out / f"explained_{name}.png", args.examples)
     methods = {n: {"match_rate": round(s["match_rate"], 4), "ms_per_match": round(s["ms_per_match"], 2),
                    "ms_per_match_mean": round(s["ms_per_match_mean"], 2)} for n, s in summaries.items()}
     print(json.dumps({"methods": with_ratio_to_pixel_ncc(methods), "host": host_record(config)}))

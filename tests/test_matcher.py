@@ -469,6 +469,43 @@ def test_look_alikes_seen_in_the_template_s_picture_are_explained_away(hncc, see
         look_alikes.prepare_in_context(template, TemplateContext(torch.from_numpy(picture)[None], torch.zeros(1, 3)))
 
 
+@pytest.mark.parametrize("seed, side, visible", [(2, "left", "right"), (4, "top", "bottom")])
+def test_explain_names_the_half_that_scored_a_half_hidden_target(halves, seed, side, visible):
+    image, template = half_hidden_scene(seed, side)
+    image, prepared = torch.from_numpy(image)[None], halves.prepare(torch.from_numpy(template)[None])
+    explanation = halves.explain(image, prepared)
+    assert explanation.match == tuple(halves.match_with_scale(image, prepared)[0].tolist())
+    assert explanation.part_names == ("top", "bottom", "left", "right")
+    assert set(explanation.best_parts().values()) == {visible}  # on both taps
+    assert explanation.look_alike_boxes == [] and explanation.look_alike_scores == []
+    with pytest.raises(ValueError, match="one image and one template"):
+        halves.explain(image.expand(2, -1, -1, -1), prepared)
+
+
+def test_explain_shows_the_look_alikes_cut_out_and_adds_up_to_the_match_score(tmp_path):
+    """Unverified, the match's score is the tap-weighted best part less the weighted best look-alike at
+    its cell; the picture of it is written."""
+    from pipeline.perception.servo_state import goal_contexts
+    import matplotlib.pyplot as plt
+
+    from pipeline.viz import save_match_explanations
+
+    matcher = make_matcher("hncc_mobilenet_v2_halves_lookalikes", verification=None)
+    picture, image, template = look_alike_in_picture(2, 15)
+    prepared = matcher.prepare_in_context(torch.from_numpy(template)[None], goal_contexts(torch.from_numpy(picture)[None]))
+    explanation = matcher.explain(torch.from_numpy(image)[None], prepared)
+    assert (180, 40, 32, 32) in [tuple(box) for box in explanation.look_alike_boxes]  # the look-alike's place
+    assert len(explanation.look_alike_scores) == len(explanation.look_alike_boxes) == matcher.look_alikes.count
+    weights = np.array([matcher.weights[k] for k in prepared.taps]) / sum(matcher.weights[k] for k in prepared.taps)
+    best_parts = np.array([max(scores) for scores in explanation.part_scores.values()])
+    fused = weights @ best_parts - matcher.look_alikes.weight * max(explanation.look_alike_scores)
+    assert explanation.match[2] == pytest.approx(fused, abs=1e-4)
+    row = dict(goal_image=picture, template_box=(112, 112, 32, 32), image=image, explanation=explanation)
+    one = plt.imread(save_match_explanations(tmp_path / "one.png", [row])).shape
+    two = plt.imread(save_match_explanations(tmp_path / "two.png", [row, row | dict(label="again")])).shape
+    assert two[1] == one[1] and two[0] > 1.8 * one[0]  # a row per explanation
+
+
 def test_hncc_refuses_bad_settings():
     with pytest.raises(ValueError, match="one non-negative weight per tap"):
         HierarchicalNCCMatcher(MultiTapExtractor(torchvision.models.mobilenet_v2().features, ("0",), (0,) * 3,

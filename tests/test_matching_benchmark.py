@@ -172,3 +172,25 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     assert done.returncode != 0 and "Traceback" not in done.stderr  # refused before any method runs, in one line
     assert "hncc_mobilenet_v2_lookalikes need each template's goal image" in done.stderr
     assert not (tmp_path / "out" / "results.json").exists()
+    subprocess.run([sys.executable, str(script), "--variant", "realistic", "--scenes", "2", "--frames",
+                    str(tmp_path / "new.npz"), "--methods", "pixel_ncc", "hncc_mobilenet_v2_lookalikes", "--examples",
+                    "2", "--threads", "1", "--out", str(tmp_path / "out")], capture_output=True, text=True, check=True)
+    written = {path.name for path in (tmp_path / "out").iterdir()}
+    assert {"results.json", "examples.png", "explained_hncc_mobilenet_v2_lookalikes.png"} <= written
+    assert not any(name.startswith("explained_pixel") for name in written)  # only hncc matchers explain
+
+
+def test_a_scale_searching_verified_hncc_is_announced_as_slow_before_real_pairs():
+    """KTM's photographs take such a matcher seconds per pair: the script says so and names the faster setting."""
+    import sys
+    from pathlib import Path
+
+    from pipeline.perception import make_matcher
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from benchmark_matching import slow_on_pairs_note
+
+    assert "--hncc-scales 1.0 --no-hncc-verify" in slow_on_pairs_note(make_matcher("hncc_mobilenet_v2_lookalikes"))
+    assert slow_on_pairs_note(make_matcher("hncc_mobilenet_v2_lookalikes", scales=(1.0,))) is None
+    assert slow_on_pairs_note(make_matcher("hncc_mobilenet_v2", verification=None)) is None
+    assert slow_on_pairs_note(make_matcher("pixel_ncc")) is None

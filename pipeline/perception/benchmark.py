@@ -263,6 +263,33 @@ def markdown_table(summaries: dict[str, dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def example_rows(hits: np.ndarray, n_rows: int) -> np.ndarray:
+    """Frames to show: up to half of ``n_rows`` misses (``hits`` (N,) bool False), the rest hits, in order."""
+    misses = np.flatnonzero(~hits)[:n_rows // 2]
+    return np.concatenate([misses, np.flatnonzero(hits)[:n_rows - len(misses)]])
+
+
+def explained_grid(matcher, frames: Frames, predictions: np.ndarray, path: Path, n_rows: int = 6) -> None:
+    """PNG of ``HierarchicalNCCMatcher.explain`` on up to half misses, the rest hits of ``predictions``
+    ((N, 3) x, y, score px): per frame, the look-alikes cut out of the goal picture and the part of
+    the template that scored the match (``viz.save_match_explanations``)."""
+    from pipeline.viz import save_match_explanations
+
+    hits = hits_of(predictions, frames)
+    rows = []
+    for index in example_rows(hits, n_rows):
+        window = slice(index, index + 1)
+        context = frames.template_contexts(window) if frames.goal_images is not None else None
+        explanation = matcher.explain(torch.from_numpy(frames.images[index])[None],
+                                      frames.prepared_templates(matcher, window))
+        rows.append(dict(goal_image=frames.goal_images[index] if context is not None else frames.templates[index],
+                         template_box=context.boxes[0].tolist() if context is not None else
+                         (0, 0, *frames.templates.shape[2:0:-1]),
+                         image=frames.images[index], explanation=explanation, target_mask=frames.target_masks[index],
+                         label=f"seed {frames.seeds[index]}: {'hit' if hits[index] else 'miss'},"))
+    save_match_explanations(path, rows, title=matcher.name)
+
+
 def example_grid(frames: Frames, predictions: dict[str, np.ndarray], path: Path, n_rows: int = 8) -> None:
     """PNG grid like the paper's Fig. 3: template, then each method's image with its match marked
     (green circle = hit, red cross = miss; the target's outline in yellow). Rows: up to half of
@@ -273,8 +300,7 @@ def example_grid(frames: Frames, predictions: dict[str, np.ndarray], path: Path,
 
     names = list(predictions)
     hits = {name: hits_of(p, frames) for name, p in predictions.items()}
-    misses = np.flatnonzero(~hits[names[0]])[:n_rows // 2]
-    order = np.concatenate([misses, np.flatnonzero(hits[names[0]])[:n_rows - len(misses)]])
+    order = example_rows(hits[names[0]], n_rows)
     height, width = frames.images.shape[1:3]
     figure, axes = plt.subplots(len(order), 1 + len(names), figsize=(2.2 * (1 + len(names)), 2.2 * len(order)),
                                 squeeze=False)

@@ -122,6 +122,10 @@ frame lost; 8 places gained nothing more; for the whole template 5 places change
 frames, 2 gained and 1 lost, so it keeps 3; docs/design.md, "Halves")."""
 
 
+PART_NAMES = {"whole": ("whole",), "halves": ("top", "bottom", "left", "right")}
+"""The parts ``template_parts`` returns, in its order, per ``PARTS``."""
+
+
 def template_parts(features: torch.Tensor, parts: str) -> list[tuple[torch.Tensor, tuple[int, int]]]:
     """(B, C, h, w) template features (cells) -> the parts that ``parts`` names, each with its offset
     (rows, cols) in cells from the template's top-left cell. A side of one cell is not halved: such a
@@ -191,6 +195,33 @@ class PreparedTemplates:
     """Per template, itself prepared at the verification's resolution (empty: no verification)."""
     look_alikes: list["PreparedTemplates | None"] = field(default_factory=list, repr=False)
     """Per template, its look-alikes prepared alike (``LookAlikes``; None: none found; empty: no context)."""
+    look_alike_boxes: list[torch.Tensor] = field(default_factory=list, repr=False)
+    """Per template, (n, 4) float x, y, w, h of its look-alikes in its context picture, px (empty: no context)."""
+
+
+@dataclass
+class MatchExplanation:
+    """Why a hierarchical match went where it did, for one image against one template
+    (``HierarchicalNCCMatcher.explain``).
+
+    match: (x, y, score, sigma) as ``match_with_scale`` (px, after any verification); scale: index into
+    the matcher's ``scales`` nearest sigma; part_names: the template's parts (``PART_NAMES``);
+    part_scores: per tap used (its module name), each part's NCC at the match's place on that tap's grid,
+    at that scale, on the first grid (before look-alikes and verification), the fused score taking the
+    best part per tap; look_alike_boxes: (n, 4) x, y, w, h (px of the template's context picture) of the
+    look-alikes cut out (none without context); look_alike_scores: each one's fused NCC at the match's
+    place on the first grid, ``LookAlikes.weight`` times the best of which was subtracted there."""
+    match: tuple[float, float, float, float]
+    scale: int
+    part_names: tuple[str, ...]
+    part_scores: dict[str, list[float]]
+    look_alike_boxes: list[tuple[float, float, float, float]]
+    look_alike_scores: list[float]
+
+    def best_parts(self) -> dict[str, str]:
+        """Per tap, the name of the part that scored the match's place."""
+        return {tap: self.part_names[max(range(len(scores)), key=scores.__getitem__)]
+                for tap, scores in self.part_scores.items()}
 
 
 class HierarchicalNCCMatcher(TemplateMatcher):
@@ -273,7 +304,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         if len(pictures) != prepared.count or tuple(context.boxes.shape) != (prepared.count, 4):
             raise ValueError(f"need one context picture and one (x, y, w, h) box per template ({prepared.count}), "
                              f"got {len(pictures)} pictures and boxes of shape {tuple(context.boxes.shape)}")
-        crops = self._look_alike_crops(pictures, context.boxes.to(self.device), prepared)
+        crops, prepared.look_alike_boxes = self._look_alike_crops(pictures, context.boxes.to(self.device), prepared)
         parts = self.look_alikes.parts
         prepared.look_alikes = [self._prepared_at(c, prepared.enlarge, self.centrings, parts) if len(c) else None
                                 for c in crops]
@@ -284,15 +315,16 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         return prepared
 
     def _look_alike_crops(self, pictures: torch.Tensor, boxes: torch.Tensor,
-                          prepared: PreparedTemplates) -> list[torch.Tensor]:
+                          prepared: PreparedTemplates) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """Per template, (n, h, w, 3) uint8 crops of its picture, template-sized, centred on its best
-        ``LookAlikes.count`` places outside its box (shifted inside the picture where they overhang)."""
+        ``LookAlikes.count`` places outside its box (shifted inside the picture where they overhang),
+        and their (n, 4) float boxes x, y, w, h in the picture's px."""
         look_alikes = self.look_alikes
         fused, stride = self.fused_maps(pictures, prepared)
         h, w = prepared.template_hw
         separation = max(look_alikes.separation_px, min(h, w) / 4)
         height, width = pictures.shape[1:3]
-        crops = []
+        crops, crop_boxes = [], []
         for picture, (bx, by, bw, bh), places in zip(pictures, boxes.tolist(),
                                                      self._places(fused, stride, prepared, 2 * look_alikes.count,
                                                                   separation)):
@@ -302,7 +334,8 @@ class HierarchicalNCCMatcher(TemplateMatcher):
                        for x, y in outside[:look_alikes.count]]
             crops.append(torch.stack([picture[y:y + h, x:x + w] for x, y in corners]) if corners
                          else picture.new_zeros(0, h, w, 3))
-        return crops
+            crop_boxes.append(torch.tensor([(x, y, w, h) for x, y in corners], dtype=torch.float32).view(-1, 4))
+        return crops, crop_boxes
 
     def _prepared_at(self, templates: torch.Tensor, enlarge: float, centrings: tuple[str, ...],
                      parts: str | None = None) -> PreparedTemplates:
@@ -482,6 +515,40 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         verified[best, 1].clamp_(0, height)
         return verified[best]
 
+    @torch.inference_mode()
+    def explain(self, image, prepared: PreparedTemplates) -> MatchExplanation:
+        """Why ``image`` ((1, H, W, 3) uint8) matched where it did against one prepared template: the match,
+        each part's NCC per tap and each look-alike's fused NCC at its place (``MatchExplanation``). Costs
+        about two matches: for pictures and debugging, not the servo loop."""
+        images, prepared = self.checked_inputs(image, prepared)
+        if len(images) != 1 or prepared.count != 1:
+            raise ValueError(f"explain takes one image and one template, got {len(images)} and {prepared.count}")
+        match = self.match_with_scale(images, prepared)[0]
+        x, y, _, sigma = match.tolist()
+        scale = min(range(len(self.scales)), key=lambda i: abs(math.log(self.scales[i] / sigma)))
+        size = prepared.sizes[scale]
+        images = images.to(self.device)
+        if prepared.enlarge > 1:
+            images = resize_images(images, tuple(round(n * prepared.enlarge) for n in images.shape[1:3]))
+        features = self.extractor(images, prepared.taps)
+        maps = {k: FeatureMapNCC(f, spectra.centring) for k, f, spectra in zip(prepared.taps, features, prepared.spectra)}
+        part_scores = {}
+        for k, spectra, cells, offsets in zip(prepared.taps, prepared.spectra, prepared.cells, prepared.offsets):
+            scores = maps[k].scores(spectra)  # scale-major, each scale's parts in turn
+            first = sum(len(scale_offsets) for scale_offsets in offsets[:scale])
+            valid = tuple(n - c + 1 for n, c in zip(maps[k].size, cells[scale]))
+            row, col = _place_cell(x, y, self.extractor.taps[k].stride, size, prepared.enlarge, valid)
+            part_scores[self.extractor.taps[k].module] = [float(scores[first + j][0, row + di, col + dj])
+                                                          for j, (di, dj) in enumerate(offsets[scale])]
+        names = PART_NAMES[self.parts] if len(prepared.offsets[0][scale]) > 1 else PART_NAMES["whole"]
+        look_alike_scores = []
+        if prepared.look_alikes and prepared.look_alikes[0] is not None:
+            theirs, fine = self._fused(maps, prepared.look_alikes[0], all_pairs=True)
+            row, col = _place_cell(x, y, fine, size, prepared.enlarge, tuple(theirs[scale].shape[-2:]))
+            look_alike_scores = theirs[scale][:, row, col].tolist()
+        boxes = prepared.look_alike_boxes[0].tolist() if prepared.look_alike_boxes else []
+        return MatchExplanation(tuple(match.tolist()), scale, names, part_scores, boxes, look_alike_scores)
+
     def match_prepared(self, images: torch.Tensor, prepared: PreparedTemplates) -> torch.Tensor:
         return self.match_with_scale(images, prepared)[:, :3]
 
@@ -514,6 +581,14 @@ def _centre_px(row: torch.Tensor, col: torch.Tensor, stride: int, size: tuple[in
     """Caller's px (x, y) of the centre of a (h, w) = ``size`` template whose top-left corner lies on
     fine-grid cell (row, col) (stride px per cell) of an image enlarged by ``enlarge``."""
     return (col * stride + size[1] / 2) / enlarge, (row * stride + size[0] / 2) / enlarge
+
+
+def _place_cell(x: float, y: float, stride: int, size: tuple[int, int], enlarge: float,
+                valid: tuple[int, int]) -> tuple[int, int]:
+    """``_centre_px`` inverted: the (row, col) cell, within ``valid`` (rows, cols), of a (h, w) = ``size``
+    template whose centre is at caller's px (x, y)."""
+    cell = [round((coordinate * enlarge - side / 2) / stride) for coordinate, side in ((y, size[0]), (x, size[1]))]
+    return tuple(min(max(0, c), n - 1) for c, n in zip(cell, valid))
 
 
 @one_thread()
