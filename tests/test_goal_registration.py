@@ -229,6 +229,36 @@ def test_relocalisation_finds_the_target_that_the_template_alone_misses():
         make_servo_env("hncc_mobilenet_v2", variant="default", relocalise=8)
 
 
+def test_a_match_that_jumps_to_a_look_alike_gives_way_to_the_place_near_the_last_match(monkeypatch):
+    """Held-out realistic episode 1,000,073, IBVS on the halves + look-alikes matcher: at step 12 a look-alike
+    about 110 px away outscores the target on the first grid (0.64 against 0.61) and registers 0.61, above
+    the weak-match bar. Without the jump check, stepping towards it brought the target back the next step
+    and the two took turns to the end (21.9 px); with it, the place near the last match (the target) is
+    kept, and it stays on the target."""
+    from pipeline.evaluation import make_controller
+    from pipeline.perception.servo_state import RELOCALISE_JUMP_PX
+    from pipeline.rollout import run_episode
+    from pipeline.servo_env import make_servo_env
+
+    from pipeline.perception import servo_state
+
+    env = make_servo_env("hncc_mobilenet_v2_halves_lookalikes", variant="realistic")
+    try:
+        policy = make_controller("ibvs", env)
+        episode = run_episode(env, policy, 1_000_073, record=True, max_steps=16)
+        errors = [float(np.linalg.norm(m - t)) for m, t in zip(episode.matched_px, episode.true_px)]
+        assert max(errors) < 8  # never on the look-alike
+        assert episode.relocalised[12]  # the step whose first-grid best was the look-alike
+        jumps = [float(np.linalg.norm(b - a)) for a, b in zip(episode.matched_px, episode.matched_px[1:])]
+        assert max(jumps) < RELOCALISE_JUMP_PX
+        monkeypatch.setattr(servo_state, "RELOCALISE_JUMP_PX", float("inf"))  # no jump check: the turns begin
+        episode = run_episode(env, policy, 1_000_073, record=True, max_steps=15)
+        errors = [float(np.linalg.norm(m - t)) for m, t in zip(episode.matched_px, episode.true_px)]
+        assert errors[12] > 50 and errors[13] < 8 and errors[14] > 50
+    finally:
+        env.close()
+
+
 def test_the_servo_env_gives_a_context_matcher_the_goal_image_and_its_look_alikes_find_the_target():
     """The same episode, 1,000,007, relocalisation off: prepared in its goal image, the look-alikes
     matcher explains away the object that hncc takes and finds the target on the first frame."""

@@ -32,6 +32,10 @@ registered too, and the best one replaces the match (its x, y, fused score as ga
 registered e_s) if it scores at least ``RELOCALISE_BELOW`` and ``RELOCALISE_MARGIN`` above the
 match. The target sits in a rigid scene that the goal image shows around it, so a 193 px window
 tells it from a look-alike that the 32 px template cannot (docs/design.md, "Relocalisation").
+A match that jumps more than ``RELOCALISE_JUMP_PX`` from the last step's is checked too: the place
+nearest the last match (within that distance) is kept unless the jump registers ``RELOCALISE_MARGIN``
+better, so two places that score alike cannot take turns (a look-alike that won every other step
+held IBVS in a two-step cycle on held-out episode 1,000,073; docs/design.md, "Relocalisation").
 With it on, ``obs["relocalised"]`` (num_envs,) bool marks the envs whose match this observation
 was replaced.
 
@@ -70,6 +74,9 @@ RELOCALISE_BELOW = 0.6
 """Registration NCC below which the match is checked against other places, and that a place must reach."""
 RELOCALISE_MARGIN = 0.1
 """How much better than the match's (NaN: -inf) a place's registration must score to replace it."""
+RELOCALISE_JUMP_PX = 16.0
+"""A match farther than this (px) from the last step's has to register ``RELOCALISE_MARGIN`` better than
+the place nearest the last match (the camera moves the image about 2 px a step at full speed)."""
 
 
 def goal_contexts(goal_images: torch.Tensor) -> TemplateContext:
@@ -195,6 +202,8 @@ class ServoStateWrapper(gym.Wrapper):
         self.relocalise = relocalise
         self.relocalised = 0
         """Matches replaced by a better-registered place since the wrapper was made."""
+        self._last_match = torch.full((self.num_envs, 2), math.nan, device=self.device)
+        """The match (px) of each env's last observation with relocalisation on; NaN after a reset."""
         self._goals = None
         self._log_scale_error = torch.zeros(self.num_envs, device=self.device)
         self._error = torch.zeros(self.num_envs, 2, device=self.device)
@@ -218,6 +227,7 @@ class ServoStateWrapper(gym.Wrapper):
                 self._goals = self.registration.prepare(goal_images)
             self._log_scale_error[reset] = 0
         self._error[reset] = 0
+        self._last_match[reset] = math.nan
         self._previous_action[reset] = 0
         self._matcher_return[reset] = 0
         return self._with_state(obs, reset), info
@@ -252,6 +262,7 @@ class ServoStateWrapper(gym.Wrapper):
             if self.relocalise:
                 match, registered, obs["relocalised"] = self._relocalised(wrist, match, places, registered,
                                                                           registration_score)
+                self._last_match = match[:, :2].to(self._last_match).clone()
             registered = registered.to(self.device)
         error = (match[:, :2] - self.desired_feature) / HALF_IMAGE_PX
         found = torch.isfinite(error).all(-1)
@@ -278,22 +289,35 @@ class ServoStateWrapper(gym.Wrapper):
     def _relocalised(self, images: torch.Tensor, match: torch.Tensor, places: list[torch.Tensor],
                      registered: torch.Tensor, score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``match`` (num_envs, 4) and its registered log sigma (num_envs,), with each weakly registered
-        env's match replaced by a better-registered one of its ``places`` ((K, 3) x, y px, fused score;
-        module docstring), and (num_envs,) bool: which were replaced."""
+        env's match replaced by a better-registered one of its ``places`` ((K, 3) x, y px, fused score),
+        and each jumped one by the place nearest its last match unless the jump registers better (module
+        docstring); and (num_envs,) bool: which were replaced."""
         replaced = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
-        weak = (~(score >= RELOCALISE_BELOW)).nonzero().flatten().tolist()  # NaN is weak
-        if not weak:
+        weak = ~(score >= RELOCALISE_BELOW)  # NaN is weak
+        jumped = torch.linalg.norm(match[:, :2].to(self._last_match) - self._last_match, dim=-1) > RELOCALISE_JUMP_PX
+        checked = (weak | jumped.to(weak.device)).nonzero().flatten().tolist()  # NaN distances do not jump
+        if not checked:
             return match, registered, replaced
         match, registered = match.clone(), registered.clone()
-        for k in weak:
-            log_sigma, scores = self.registration.log_scale_about_places(images[k], self._goals[k], places[k][:, :2],
-                                                                         self.desired_feature[k])
-            best = int(torch.nan_to_num(scores, nan=-math.inf).argmax())
+        for k in checked:
             current = float(score[k]) if torch.isfinite(score[k]) else -math.inf
-            if scores[best] >= RELOCALISE_BELOW and scores[best] > current + RELOCALISE_MARGIN:
-                match[k, :3] = places[k][best].to(match)
-                registered[k] = log_sigma[best]
-                replaced[k] = True
+            tries = []
+            if jumped[k]:  # the place nearest the last match, unless the jump registers better
+                distance = torch.linalg.norm(places[k][:, :2].to(self._last_match) - self._last_match[k], dim=-1)
+                nearest = int(distance.argmin())
+                if distance[nearest] <= RELOCALISE_JUMP_PX:
+                    tries.append((places[k][nearest:nearest + 1], current - RELOCALISE_MARGIN))
+            if weak[k]:  # any place that registers better
+                tries.append((places[k], current + RELOCALISE_MARGIN))
+            for candidates, bar in tries:
+                log_sigma, scores = self.registration.log_scale_about_places(images[k], self._goals[k],
+                                                                             candidates[:, :2], self.desired_feature[k])
+                best = int(torch.nan_to_num(scores, nan=-math.inf).argmax())
+                if scores[best] >= RELOCALISE_BELOW and scores[best] > bar:
+                    match[k, :3] = candidates[best].to(match)
+                    registered[k] = log_sigma[best]
+                    replaced[k] = True
+                    break
         self.relocalised += int(replaced.sum())
         return match, registered, replaced
 
