@@ -5,9 +5,10 @@
     python scripts/benchmark_matching.py --variant realistic     # the task's realistic scenes
     python scripts/benchmark_matching.py --pairs ../shared/data/KTMdata   # real image pairs
 
-Scenes: writes results.json, table.md, examples.png, config.json and, per hncc_* method,
-explained_NAME.png (the look-alikes cut out of each goal picture and the part of the template that
-scored the match, on misses and hits) into --out (see ``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
+Scenes: writes results.json, table.md, examples.png, config.json and, per hierarchical method
+(hncc_*, cnn_*_verified), explained_NAME.png (the look-alikes cut out of each goal picture and the
+part of the template that scored the match, on misses and hits) into --out (see
+``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
 {"methods": {NAME: {"match_rate": ..., "ms_per_match": ... (median), "ms_per_match_mean": ...}}, "host": ...}.
 Real pairs (``--pairs``, see ``pipeline.perception.real_pairs``): writes results.json, success.png
 and config.json; prints the success AUC over IoU thresholds 0, 0.05, ..., 1, the centre-in-box rate
@@ -138,8 +139,8 @@ def slow_on_pairs_note(matcher: TemplateMatcher) -> str | None:
         return None
     return (f"note: {matcher.name} searches {len(matcher.scales)} scales and verifies ambiguous peaks: on the KTM "
             "photographs that took a median 2.2 s per pair at 1 thread (the 200 pairs about 12 min); "
-            "--hncc-scales 1.0 --no-hncc-verify took 0.46 s and scored higher there (docs/design.md, "
-            "'Real image pairs')")
+            "--hncc-scales 1.0 --no-hncc-verify took 0.46 s, and scored higher there for hncc and its look-alikes "
+            "(docs/design.md, 'Real image pairs')")
 
 
 def main_pairs(args, config: dict) -> None:
