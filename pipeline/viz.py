@@ -114,8 +114,8 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
             goal_ax.add_patch(Rectangle((x, y), w, h, fill=False, ec="red", lw=1.2))
             goal_ax.text(x, y - 1, f"{k + 1}: {score:.2f}", color="white", fontsize=6, va="bottom",
                          bbox=dict(fc="red", alpha=0.7, pad=0.5, lw=0))
-        goal_ax.set_title("goal picture: template (yellow), look-alikes cut out (red)\n"
-                          "with their fused NCC at the match", fontsize=7)
+        goal_ax.set_title("goal picture: template (yellow), look-alikes cut out (red)\nwith their fused NCC at the match"
+                          if explanation.look_alike_boxes else "goal picture: template (yellow)", fontsize=7)
         image = row["image"]
         image_ax.imshow(image, extent=(0, image.shape[1], image.shape[0], 0))
         if row.get("target_mask") is not None:
