@@ -364,11 +364,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
     def fused_maps(self, images: torch.Tensor, prepared: PreparedTemplates) -> tuple[list[torch.Tensor], int]:
         """One fused (B, H', W') NCC map per scale on the finest used tap's grid, and that grid's stride
         (px); with look-alikes prepared, less ``LookAlikes.weight`` x the best look-alike's map."""
-        images = images.to(self.device)
-        if prepared.enlarge > 1:
-            images = resize_images(images, tuple(round(n * prepared.enlarge) for n in images.shape[1:3]))
-        features = self.extractor(images, prepared.taps)
-        maps = {k: FeatureMapNCC(f, spectra.centring) for k, f, spectra in zip(prepared.taps, features, prepared.spectra)}
+        maps = self._feature_maps(images, prepared)
         fused, fine = self._fused(maps, prepared)
         if prepared.count == 1 and prepared.look_alikes and prepared.look_alikes[0] is not None:
             look_alikes = prepared.look_alikes[0]  # one template's look-alikes, each against every image at once
@@ -382,6 +378,14 @@ class HierarchicalNCCMatcher(TemplateMatcher):
                     for scores, their_scores in zip(fused, theirs):
                         scores[b] -= self.look_alikes.weight * their_scores.amax(0)
         return fused, fine
+
+    def _feature_maps(self, images: torch.Tensor, prepared: PreparedTemplates) -> dict[int, FeatureMapNCC]:
+        """Per tap used by ``prepared``, the images' (enlarged by ``prepared.enlarge``) feature map, ready for NCC."""
+        images = images.to(self.device)
+        if prepared.enlarge > 1:
+            images = resize_images(images, tuple(round(n * prepared.enlarge) for n in images.shape[1:3]))
+        features = self.extractor(images, prepared.taps)
+        return {k: FeatureMapNCC(f, spectra.centring) for k, f, spectra in zip(prepared.taps, features, prepared.spectra)}
 
     def _fused(self, maps: dict[int, FeatureMapNCC], prepared: PreparedTemplates,
                all_pairs: bool = False) -> tuple[list[torch.Tensor], int]:
@@ -527,11 +531,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         x, y, _, sigma = match.tolist()
         scale = min(range(len(self.scales)), key=lambda i: abs(math.log(self.scales[i] / sigma)))
         size = prepared.sizes[scale]
-        images = images.to(self.device)
-        if prepared.enlarge > 1:
-            images = resize_images(images, tuple(round(n * prepared.enlarge) for n in images.shape[1:3]))
-        features = self.extractor(images, prepared.taps)
-        maps = {k: FeatureMapNCC(f, spectra.centring) for k, f, spectra in zip(prepared.taps, features, prepared.spectra)}
+        maps = self._feature_maps(images, prepared)
         part_scores = {}
         for k, spectra, cells, offsets in zip(prepared.taps, prepared.spectra, prepared.cells, prepared.offsets):
             scores = maps[k].scores(spectra)  # scale-major, each scale's parts in turn
