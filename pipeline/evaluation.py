@@ -114,6 +114,65 @@ def save_action_picture(path: Path, name: str, episodes: list[Episode], ibvs_gai
                              title=f"{name}, seed {episode.seed} ({outcome})")
 
 
+def replay_recorded(env, policy: Policy, episode: Episode) -> Episode:
+    """``episode``'s seed run again on ``env`` by ``policy``, its images recorded (``run_episodes``' record):
+    pictures of an episode that the evaluation did not record. Every controller but ``random`` (whose
+    stream of actions goes on) replays it step for step on the same env (``replays``)."""
+    return next(run_episodes(env, policy, [episode.seed], record=True))
+
+
+def replays(evaluated: Episode, replay: Episode) -> bool:
+    """Whether ``replay`` ended as ``evaluated`` did: same length, final error within 1e-3 px."""
+    return replay.length == evaluated.length and abs(replay.final_px_error - evaluated.final_px_error) < 1e-3
+
+
+def lost_steps(episode: Episode, threshold_px: float) -> list[int]:
+    """Recorded steps whose state's match (``Episode.matched_px``) is missing or at least ``threshold_px``
+    from the true target centre."""
+    return [i for i, (matched, true) in enumerate(zip(episode.matched_px, episode.true_px))
+            if not np.isfinite(matched).all() or np.hypot(*(np.asarray(matched) - true)) >= threshold_px]
+
+
+def save_failure_pictures(out: Path, name: str, evaluated: Episode, replay: Episode, matcher=None) -> list[Path]:
+    """Pictures of a failed episode, from its recorded ``replay`` (``replay_recorded``): ``failed_NAME_SEED.png``,
+    a servo strip including the first step whose match was lost (``lost_steps``, 12.8 px) and the first
+    relocalised one; and, where ``matcher`` (the state's) can ``explain`` its matches and the task has a goal
+    image, ``explained_NAME_SEED.png``: why the matcher's own match went where it did at the first lost
+    step and the last step (``viz.save_match_explanations``, the true target circled)."""
+    from pipeline.perception.servo_state import goal_contexts
+    from pipeline.viz import pick_frames, save_match_explanations, save_servo_strip
+    from tasks.ur5e import WRIST_CAMERA_SIZE
+    from tasks.visual_servo import TEMPLATE_BOX, UR5eVisualServoEnv
+
+    threshold = UR5eVisualServoEnv.E_THRESH * WRIST_CAMERA_SIZE / 2
+    lost = lost_steps(replay, threshold)
+    moved = [i for i, relocalised in enumerate(replay.relocalised) if relocalised]
+    title = f"{name}, seed {evaluated.seed}: failed, final error {evaluated.final_px_error:.1f} px"
+    if not replays(evaluated, replay):
+        title += f" (its re-run, drawn here, ended {replay.final_px_error:.1f} px off after {replay.length} steps)"
+    idx = pick_frames(len(replay.images), include=[*lost[:1], *moved[:1]])
+    paths = [save_servo_strip(out / f"failed_{name}_{evaluated.seed}.png", [replay.images[i] for i in idx], idx,
+                              replay.template, (WRIST_CAMERA_SIZE / 2, WRIST_CAMERA_SIZE / 2),
+                              [replay.true_px[i] for i in idx], matched_px=[replay.matched_px[i] for i in idx],
+                              scores=[replay.scores[i] for i in idx],
+                              relocalised=[replay.relocalised[i] for i in idx] if replay.relocalised else None,
+                              title=title)]
+    if matcher is None or not hasattr(matcher, "explain") or replay.goal_image is None:
+        return paths
+    goal = torch.from_numpy(replay.goal_image)[None]
+    prepared = matcher.prepare_in_context(torch.from_numpy(replay.template)[None], goal_contexts(goal))
+    rows = []
+    for i in sorted({*lost[:1], len(replay.images) - 1}):
+        off = np.hypot(*(np.asarray(replay.matched_px[i]) - replay.true_px[i]))
+        state = f"the state's match {off:.0f} px off" + (" (relocalised)" if i in moved else "")
+        rows.append(dict(goal_image=replay.goal_image, template_box=TEMPLATE_BOX, image=replay.images[i],
+                         explanation=matcher.explain(torch.from_numpy(replay.images[i])[None], prepared),
+                         true_px=replay.true_px[i], label=f"step {i}, {state};"))
+    paths.append(save_match_explanations(out / f"explained_{name}_{evaluated.seed}.png", rows,
+                                         title=f"{name}, seed {evaluated.seed} (failed): the matcher's own match in cyan"))
+    return paths
+
+
 def controller_factory(name: str, checkpoint: Path | None = None, ibvs_gain: float = 10.0, trim: bool = False):
     """``env -> Policy`` for ``make_controller``, picklable, for Ray workers that build their own env."""
     return partial(_controller_on, name, checkpoint, ibvs_gain, trim)

@@ -98,7 +98,7 @@ HALF_SPANS = {"whole": (0, 1, 0, 1), "top": (0, 0.5, 0, 1), "bottom": (0.5, 1, 0
 def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -> Path:
     """One row per match explained (``HierarchicalNCCMatcher.explain``). Each row is a dict with
     ``goal_image``, ``template_box`` (x, y, w, h px in it), ``image``, ``explanation`` and optionally
-    ``target_mask`` (bool (H, W)) and ``label``. Left: the goal picture, the template's box in yellow and the
+    ``target_mask`` (bool (H, W)), ``true_px`` (the target's centre (x, y), circled in red) and ``label``. Left: the goal picture, the template's box in yellow and the
     look-alikes cut out in red, each with its fused NCC at the match. Right: the image, the matched box
     (the template's size times sigma) with the part that scored it on the finest tap shaded, the
     target's outline in yellow; the title lists each tap's best part and its NCC."""
@@ -122,6 +122,8 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
             height, width = row["target_mask"].shape
             image_ax.contour(np.arange(width) + 0.5, np.arange(height) + 0.5, row["target_mask"], levels=[0.5],
                              colors="yellow", linewidths=0.6)
+        if row.get("true_px") is not None:
+            image_ax.plot(*row["true_px"], "o", mfc="none", mec="red", ms=10, mew=1.5)
         x, y, score, sigma = explanation.match
         w, h = bw * sigma, bh * sigma
         left, top = x - w / 2, y - h / 2

@@ -16,7 +16,11 @@ frame included) and an action trace per controller (actions_NAME.png:
 its first failed episode, else the first; per axis its action beside the IBVS law's on the same
 matcher state, and the true pixel error) to --out, and on 3-axis variants with the goal
 registration registration_NAME.png (what the registration compared at the first episode's first,
-first relocalised and last steps); prints one JSON line per controller, one
+first relocalised and last steps). Up to --explain-failures failed episodes per controller (not
+``random``) are run again with their images recorded: failed_NAME_SEED.png (a servo strip with the
+first step whose match was lost) and, for matchers that explain their matches (hncc_*,
+cnn_*_verified) on tasks with a goal image, explained_NAME_SEED.png (the look-alikes cut out of the
+goal picture and the part of the template that scored the match, at that step and the last); prints one JSON line per controller, one
 with the final-error comparison, the last line being all summaries together. With ``--by-psi``
 (uncalibrated variants) the episodes are also binned by the camera mount's |psi| (30 deg bins):
 by_psi.json, by_psi.md and by_psi.png (success rate and median steps to threshold against |psi|),
@@ -39,7 +43,8 @@ import tyro  # noqa: E402
 
 from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_table, controller_factory,  # noqa: E402
                                  evaluate, evaluate_on_ray, final_error_comparison, final_error_table,
-                                 make_controller, markdown_table, save_action_picture)
+                                 make_controller, markdown_table, replay_recorded, save_action_picture,
+                                 save_failure_pictures)
 from pipeline.perception import MatcherName, TemplateMatcher, make_matcher  # noqa: E402
 from pipeline.perception.goal_registration import GoalRegistration  # noqa: E402
 from pipeline.perception.servo_state import (DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, SCALE_SOURCES, goal_contexts,  # noqa: E402
@@ -88,6 +93,9 @@ class EvalArgs:
     its rest point, so that it stops at the goal (pipeline/rl/rest_point.py)."""
     ibvs_gain: float = 10.0
     """Proportional gain of the IBVS law (action per normalised error)."""
+    explain_failures: int = 2
+    """Failed episodes per controller (not ``random``) run again with their images recorded and drawn:
+    failed_NAME_SEED.png, and explained_NAME_SEED.png where the matcher explains its matches (0: none)."""
     reference: str | None = None
     """Label the final pixel errors are compared with (default: the first checkpoint's, else the
     first controller)."""
@@ -114,6 +122,8 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
         sys.exit("evaluate: controller 'checkpoint' needs --checkpoint PATH")
     if args.episodes < 1 or args.num_envs < 1:
         sys.exit("evaluate: --episodes and --num-envs must be >= 1")
+    if args.explain_failures < 0:
+        sys.exit(f"evaluate: --explain-failures {args.explain_failures}: give a count of episodes, >= 0")
     if args.by_psi and args.variant not in UNCALIBRATED_VARIANTS:
         sys.exit(f"evaluate: --by-psi needs a variant with a drawn camera mount {UNCALIBRATED_VARIANTS}, "
                  f"not {args.variant!r}")
@@ -177,6 +187,7 @@ def main(argv=None) -> dict:
     # the state's matcher again, once per run, for the registration pictures (3-axis, goal registration)
     pictured = args.scale_source == "goal_registration" and variant_action_dim(args.variant) == SCALE_ACTION_DIM
     picture_matcher = make_matcher(args.matcher or default_matcher(args.variant)) if pictured else None
+    replay_env = env  # where failed episodes are run again with images (a one-env copy on Ray)
     try:
         runs = [(label, "checkpoint", path, False) for label, path in checkpoints.items()
                 if "checkpoint" in controllers]
@@ -207,10 +218,19 @@ def main(argv=None) -> dict:
             save_action_picture(args.out / f"actions_{name}.png", name, episodes, args.ibvs_gain)
             if picture_matcher is not None:
                 save_registration_picture(args.out / f"registration_{name}.png", first, picture_matcher)
+            failed = [e for e in episodes if not e.success][:args.explain_failures] if controller != "random" else []
+            if failed:
+                replay_env = replay_env or make_env(num_envs=1)
+                picture_matcher = picture_matcher or make_matcher(args.matcher or default_matcher(args.variant))
+                replayer = make_controller(controller, replay_env, checkpoint=checkpoint, ibvs_gain=args.ibvs_gain,
+                                           trim=trim)
+                for episode in failed:
+                    save_failure_pictures(args.out, name, episode, replay_recorded(replay_env, replayer, episode),
+                                          picture_matcher)
             print(json.dumps({"controller": name, **summary}))
     finally:
-        if env is not None:
-            env.close()
+        for opened in {id(e): e for e in (env, replay_env) if e is not None}.values():
+            opened.close()
     comparison = final_error_comparison(episodes_by_name, args.reference)
     (args.out / "results.json").write_text(json.dumps(results, indent=2))
     with open(args.out / "episodes.csv", "w", newline="") as f:

@@ -1,5 +1,6 @@
 """The 3-axis state's scale error from registering the wrist image on the goal image."""
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -314,15 +315,40 @@ def test_every_script_refuses_a_matcher_without_a_scale_estimate_on_a_three_axis
     assert not out.exists()
 
 
-def test_evaluate_draws_what_the_registration_compared_on_three_axis_variants_only(tmp_path):
+def test_evaluate_draws_what_the_registration_compared_on_three_axis_variants_only_and_explains_failures(tmp_path):
+    """Held-out 1,000,118 fails under IBVS on the realistic scenes: besides the registration picture, its
+    re-run is drawn (failed_ibvs_SEED.png) and the matcher explains its matches (explained_ibvs_SEED.png)."""
     import evaluate
 
-    evaluate.main(["--variant", "realistic", "--controllers", "ibvs", "--episodes", "1", "--seed-offset", "1000007",
+    evaluate.main(["--variant", "realistic", "--controllers", "ibvs", "--episodes", "1", "--seed-offset", "1000118",
                    "--threads", "1", "--out", str(tmp_path / "realistic")])
-    assert (tmp_path / "realistic" / "registration_ibvs.png").stat().st_size > 0
+    for picture in ("registration_ibvs.png", "failed_ibvs_1000118.png", "explained_ibvs_1000118.png"):
+        assert (tmp_path / "realistic" / picture).stat().st_size > 0
     evaluate.main(["--controllers", "ibvs", "--episodes", "1", "--threads", "1", "--out", str(tmp_path / "default")])
     assert (tmp_path / "default" / "strip_ibvs.png").is_file()
     assert not (tmp_path / "default" / "registration_ibvs.png").exists()  # a 2-axis state registers nothing
+
+
+def test_a_failed_episode_replays_step_for_step_with_its_images_and_its_lost_steps():
+    """The evaluation records no images but the first episode's; a failed one is run again for its pictures.
+    IBVS on held-out 1,000,118 (its target starts hidden under a card, so the match is elsewhere from the
+    first frame) replays action for action on the same env, now with one image per step and the reset."""
+    from pipeline.evaluation import evaluate, lost_steps, make_controller, replay_recorded, replays
+    from pipeline.servo_env import make_servo_env
+
+    env = make_servo_env(None, variant="realistic")
+    try:
+        _, [episode] = evaluate(env, make_controller("ibvs", env), 1, 1_000_118)
+        replay = replay_recorded(env, make_controller("ibvs", env), episode)
+    finally:
+        env.close()
+    assert not episode.success and not episode.images and replays(episode, replay)
+    np.testing.assert_array_equal(np.stack(replay.actions), np.stack(episode.actions))
+    assert len(replay.images) == len(replay.true_px) == len(replay.matched_px) == replay.length + 1
+    lost = lost_steps(replay, 12.8)
+    assert lost[0] == 0 and lost == lost_steps(replay, 100.0)  # never within 100 px of the target
+    shorter = dataclasses.replace(replay, length=replay.length - 1)
+    assert not replays(episode, shorter)
 
 
 def test_summaries_count_relocalised_steps_only_where_relocalisation_ran():
