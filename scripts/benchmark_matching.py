@@ -10,8 +10,8 @@ Scenes: writes results.json, table.md, examples.png, config.json and, per hierar
 part of the template that scored the match, on misses and hits) into --out (see
 ``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
 {"methods": {NAME: {"match_rate": ..., "ms_per_match": ... (median), "ms_per_match_mean": ...}}, "host": ...}.
-Real pairs (``--pairs``, see ``pipeline.perception.real_pairs``): writes results.json, success.png
-and config.json; prints the success AUC over IoU thresholds 0, 0.05, ..., 1, the centre-in-box rate
+Real pairs (``--pairs``, see ``pipeline.perception.real_pairs``): writes results.json, success.png,
+config.json and, per hierarchical method, explained_NAME.png (misses at IoU 0.5 first); prints the success AUC over IoU thresholds 0, 0.05, ..., 1, the centre-in-box rate
 and ms per match per method, last line {"methods": {NAME: {"auc": ..., "hit_rate": ...,
 "ms_per_match": ...}}, "host": ...}.
 
@@ -43,7 +43,7 @@ from pipeline.perception import (MATCHER_NAMES, HierarchicalNCCMatcher, MatcherN
 from pipeline.perception.benchmark import (Frames, batched_ms_per_image, example_grid, explained_grid,  # noqa: E402
                                            markdown_table, render_frames, run_method, summarise, write_json,
                                            zoom_frames)
-from pipeline.perception.real_pairs import load_pairs, run_on_pairs, success_plot  # noqa: E402
+from pipeline.perception.real_pairs import explained_pairs, load_pairs, run_on_pairs, success_plot  # noqa: E402
 from pipeline.perception.weights import MissingWeightsError  # noqa: E402
 from tasks import Variant  # noqa: E402
 
@@ -153,6 +153,8 @@ def main_pairs(args, config: dict) -> None:
         if (note := slow_on_pairs_note(matcher)) is not None:
             print(note, file=sys.stderr)
         results[name] = run_on_pairs(matcher, pairs)
+        if isinstance(matcher, HierarchicalNCCMatcher):
+            explained_pairs(matcher, pairs, results[name]["iou"], args.out / f"explained_{name}.png", args.examples)
         methods[name] = {k: round(results[name][k], 4 if k != "ms_per_match" else 2)
                          for k in ("auc", "hit_rate", "ms_per_match")}
         print(f"{name}: success AUC {methods[name]['auc']:.3f}, centre in box {methods[name]['hit_rate']:.3f}, "

@@ -194,3 +194,32 @@ def test_a_scale_searching_verified_hncc_is_announced_as_slow_before_real_pairs(
     assert slow_on_pairs_note(make_matcher("hncc_mobilenet_v2_lookalikes", scales=(1.0,))) is None
     assert slow_on_pairs_note(make_matcher("hncc_mobilenet_v2", verification=None)) is None
     assert slow_on_pairs_note(make_matcher("pixel_ncc")) is None
+
+
+def test_the_pairs_benchmark_explains_each_hierarchical_method_on_its_pairs(tmp_path):
+    """With ``--pairs``, a hierarchical method also gets explained_NAME.png (``real_pairs.explained_pairs``):
+    here pair 1's search frame is its template frame shifted by (4, 2) px, so the match hits, and pair 2's is
+    other noise, a miss; pixel NCC gets no such picture."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pairs = tmp_path / "pairs"
+    pairs.mkdir()
+    rng = np.random.default_rng(0)
+    first = rng.integers(0, 255, (64, 80, 3), dtype=np.uint8)
+    searched = {1: np.roll(first, (2, 4), axis=(0, 1)), 2: rng.integers(0, 255, (64, 80, 3), dtype=np.uint8)}
+    for number, second in searched.items():
+        for label, image, box in ((1, first, (20, 16, 32, 32)), (2, second, (24, 18, 32, 32))):
+            stem = pairs / f"pair{number:04d}_frm{label}_Seq_{label:04d}"
+            cv2.imwrite(str(stem.with_suffix(".jpg")), image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 100])
+            stem.with_suffix(".txt").write_text(",".join(map(str, box)) + "\n")
+    script = Path(__file__).resolve().parents[1] / "scripts" / "benchmark_matching.py"
+    subprocess.run([sys.executable, str(script), "--pairs", str(pairs), "--methods", "pixel_ncc", "hncc_mobilenet_v2",
+                    "--hncc-scales", "1.0", "--no-hncc-verify", "--examples", "2", "--threads", "1",
+                    "--out", str(tmp_path / "out")], capture_output=True, text=True, check=True)
+    iou = json.loads((tmp_path / "out" / "results.json").read_text())["methods"]["hncc_mobilenet_v2"]["iou"]
+    assert iou[0] > 0.5 >= iou[1]
+    assert (tmp_path / "out" / "explained_hncc_mobilenet_v2.png").stat().st_size > 0
+    assert not (tmp_path / "out" / "explained_pixel_ncc.png").exists()

@@ -277,7 +277,7 @@ def explained_grid(matcher, frames: Frames, predictions: np.ndarray, path: Path,
 
     hits = hits_of(predictions, frames)
     rows = []
-    for index in example_rows(hits, n_rows):
+    for index in tqdm(example_rows(hits, n_rows), desc=f"explaining {matcher.name}", unit="frame", leave=False):
         window = slice(index, index + 1)
         context = frames.template_contexts(window) if frames.goal_images is not None else None
         explanation = matcher.explain(torch.from_numpy(frames.images[index])[None],

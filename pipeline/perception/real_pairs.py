@@ -138,6 +138,27 @@ def run_on_pairs(matcher: TemplateMatcher, pairs: list[ImagePair]) -> dict:
     return result
 
 
+def explained_pairs(matcher, pairs: list[ImagePair], iou: np.ndarray, path: Path, n_rows: int = 6) -> None:
+    """PNG of ``HierarchicalNCCMatcher.explain`` on up to half misses (IoU <= 0.5 in ``iou``, per pair), the
+    rest hits: per pair, the frm1 picture with the template's box and the look-alikes cut out of it, and the
+    frm2 image with the matched box, the part that scored it and the true box's centre circled
+    (``viz.save_match_explanations``)."""
+    from pipeline.perception.benchmark import example_rows
+    from pipeline.viz import save_match_explanations
+
+    hits = iou > 0.5
+    rows = []
+    for index in tqdm(example_rows(hits, n_rows), desc=f"explaining {matcher.name}", unit="pair", leave=False):
+        pair = pairs[index]
+        prepared = matcher.prepare_in_context(torch.from_numpy(pair.template())[None], pair.template_context())
+        x, y, w, h = pair.true_box
+        rows.append(dict(goal_image=pair.template_image, template_box=pair.cut_box(), image=pair.search_image,
+                         explanation=matcher.explain(torch.from_numpy(pair.search_image)[None], prepared),
+                         true_px=(x + w / 2, y + h / 2),
+                         label=f"{pair.name}: IoU {iou[index]:.2f}, {'hit' if hits[index] else 'miss'},"))
+    save_match_explanations(path, rows, title=matcher.name)
+
+
 def success_plot(curves: dict[str, list[float]], path: Path, n_pairs: int) -> None:
     """PNG of each method's success rate against the IoU threshold, its AUC in the legend."""
     import matplotlib
