@@ -331,7 +331,7 @@ def test_evaluate_draws_what_the_registration_compared_on_three_axis_variants_on
 
 def test_a_failed_episode_replays_step_for_step_with_its_images_and_its_lost_steps():
     """The evaluation records no images but the first episode's; a failed one is run again for its pictures.
-    IBVS on held-out 1,000,118 (its target starts hidden under a card, so the match is elsewhere from the
+    IBVS on held-out 1,000,118 (its target starts hidden under a clutter object, so the match is elsewhere from the
     first frame) replays action for action on the same env, now with one image per step and the reset."""
     from pipeline.evaluation import evaluate, lost_steps, make_controller, replay_recorded, replays
     from pipeline.servo_env import make_servo_env
