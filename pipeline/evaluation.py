@@ -168,8 +168,8 @@ def save_failure_pictures(out: Path, name: str, evaluated: Episode, replay: Epis
         rows.append(dict(goal_image=replay.goal_image, template_box=TEMPLATE_BOX, image=replay.images[i],
                          explanation=matcher.explain(torch.from_numpy(replay.images[i])[None], prepared),
                          true_px=replay.true_px[i], label=f"step {i}, {state};"))
-    paths.append(save_match_explanations(out / f"explained_{name}_{evaluated.seed}.png", rows,
-                                         title=f"{name}, seed {evaluated.seed} (failed): the matcher's own match in cyan"))
+    title = f"{name}, seed {evaluated.seed} (failed): the matcher's own match in cyan"
+    paths.append(save_match_explanations(out / f"explained_{name}_{evaluated.seed}.png", rows, title=title))
     return paths
 
 

@@ -98,10 +98,11 @@ HALF_SPANS = {"whole": (0, 1, 0, 1), "top": (0, 0.5, 0, 1), "bottom": (0.5, 1, 0
 def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -> Path:
     """One row per match explained (``HierarchicalNCCMatcher.explain``). Each row is a dict with
     ``goal_image``, ``template_box`` (x, y, w, h px in it), ``image``, ``explanation`` and optionally
-    ``target_mask`` (bool (H, W)), ``true_px`` (the target's centre (x, y), circled in red) and ``label``. Left: the goal picture, the template's box in yellow and the
-    look-alikes cut out in red, each with its fused NCC at the match. Right: the image, the matched box
-    (the template's size times sigma) with the part that scored it on the finest tap shaded, the
-    target's outline in yellow; the title lists each tap's best part and its NCC."""
+    ``target_mask`` (bool (H, W)), ``true_px`` (the target's centre (x, y), circled in red) and ``label``.
+    Left: the goal picture, the template's box in yellow and the look-alikes cut out in red, each with its
+    fused NCC at the match. Right: the image, the matched box (the template's size times sigma) with the
+    part that scored it on the finest tap shaded, the target's outline in yellow; the title lists each
+    tap's best part and its NCC."""
     from matplotlib.patches import Rectangle
 
     fig, axes = plt.subplots(len(rows), 2, figsize=(7.2, 3.3 * len(rows)), squeeze=False)

@@ -11,9 +11,9 @@ part of the template that scored the match, on misses and hits) into --out (see
 ``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
 {"methods": {NAME: {"match_rate": ..., "ms_per_match": ... (median), "ms_per_match_mean": ...}}, "host": ...}.
 Real pairs (``--pairs``, see ``pipeline.perception.real_pairs``): writes results.json, success.png,
-config.json and, per hierarchical method, explained_NAME.png (misses at IoU 0.5 first); prints the success AUC over IoU thresholds 0, 0.05, ..., 1, the centre-in-box rate
-and ms per match per method, last line {"methods": {NAME: {"auc": ..., "hit_rate": ...,
-"ms_per_match": ...}}, "host": ...}.
+config.json and, per hierarchical method, explained_NAME.png (misses at IoU 0.5 first); prints the
+success AUC over IoU thresholds 0, 0.05, ..., 1, the centre-in-box rate and ms per match per method,
+last line {"methods": {NAME: {"auc": ..., "hit_rate": ..., "ms_per_match": ...}}, "host": ...}.
 
 Times depend on what else the host runs (the same match took 17-28 ms within one hour here): each
 method also gets ``ms_vs_pixel_ncc``, its median over pixel NCC's in the same run, when pixel_ncc is

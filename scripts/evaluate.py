@@ -20,11 +20,11 @@ first relocalised and last steps). Up to --explain-failures failed episodes per 
 ``random``) are run again with their images recorded: failed_NAME_SEED.png (a servo strip with the
 first step whose match was lost) and, for matchers that explain their matches (hncc_*,
 cnn_*_verified) on tasks with a goal image, explained_NAME_SEED.png (the look-alikes cut out of the
-goal picture and the part of the template that scored the match, at that step and the last); prints one JSON line per controller, one
-with the final-error comparison, the last line being all summaries together. With ``--by-psi``
-(uncalibrated variants) the episodes are also binned by the camera mount's |psi| (30 deg bins):
-by_psi.json, by_psi.md and by_psi.png (success rate and median steps to threshold against |psi|),
-and the JSON line before the last holds the bins.
+goal picture and the part of the template that scored the match, at that step and the last).
+Prints one JSON line per controller, one with the final-error comparison, the last line being all
+summaries together. With ``--by-psi`` (uncalibrated variants) the episodes are also binned by the
+camera mount's |psi| (30 deg bins): by_psi.json, by_psi.md and by_psi.png (success rate and median
+steps to threshold against |psi|), and the JSON line before the last holds the bins.
 """
 
 import csv
@@ -40,6 +40,7 @@ import _runtime_env  # noqa: F401,E402  (before torch)
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import tyro  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_table, controller_factory,  # noqa: E402
                                  evaluate, evaluate_on_ray, final_error_comparison, final_error_table,
@@ -188,6 +189,7 @@ def main(argv=None) -> dict:
     pictured = args.scale_source == "goal_registration" and variant_action_dim(args.variant) == SCALE_ACTION_DIM
     picture_matcher = make_matcher(args.matcher or default_matcher(args.variant)) if pictured else None
     replay_env = env  # where failed episodes are run again with images (a one-env copy on Ray)
+    explaining = None  # the state's matcher again, built at the first failure, for explained_NAME_SEED.png
     try:
         runs = [(label, "checkpoint", path, False) for label, path in checkpoints.items()
                 if "checkpoint" in controllers]
@@ -221,12 +223,14 @@ def main(argv=None) -> dict:
             failed = [e for e in episodes if not e.success][:args.explain_failures] if controller != "random" else []
             if failed:
                 replay_env = replay_env or make_env(num_envs=1)
-                picture_matcher = picture_matcher or make_matcher(args.matcher or default_matcher(args.variant))
+                explaining = explaining or picture_matcher or make_matcher(
+                    args.matcher or default_matcher(args.variant))
                 replayer = make_controller(controller, replay_env, checkpoint=checkpoint, ibvs_gain=args.ibvs_gain,
                                            trim=trim)
-                for episode in failed:
+                for episode in tqdm(failed, desc=f"{name}: failed episodes re-run for pictures", unit="episode",
+                                    leave=False):
                     save_failure_pictures(args.out, name, episode, replay_recorded(replay_env, replayer, episode),
-                                          picture_matcher)
+                                          explaining)
             print(json.dumps({"controller": name, **summary}))
     finally:
         for opened in {id(e): e for e in (env, replay_env) if e is not None}.values():

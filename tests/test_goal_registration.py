@@ -324,9 +324,13 @@ def test_evaluate_draws_what_the_registration_compared_on_three_axis_variants_on
                    "--threads", "1", "--out", str(tmp_path / "realistic")])
     for picture in ("registration_ibvs.png", "failed_ibvs_1000118.png", "explained_ibvs_1000118.png"):
         assert (tmp_path / "realistic" / picture).stat().st_size > 0
-    evaluate.main(["--controllers", "ibvs", "--episodes", "1", "--threads", "1", "--out", str(tmp_path / "default")])
-    assert (tmp_path / "default" / "strip_ibvs.png").is_file()
-    assert not (tmp_path / "default" / "registration_ibvs.png").exists()  # a 2-axis state registers nothing
+    # default held-out 1,000,013: IBVS fails (a look-alike), the expert after it does not
+    evaluate.main(["--controllers", "ibvs", "expert", "--episodes", "1", "--seed-offset", "1000013", "--threads", "1",
+                   "--out", str(tmp_path / "default")])
+    drawn = {path.name for path in (tmp_path / "default").glob("*.png")}
+    assert {"strip_ibvs.png", "strip_expert.png", "failed_ibvs_1000013.png"} <= drawn
+    assert not any(name.startswith(("registration_", "explained_")) for name in drawn)  # a 2-axis state registers
+    # nothing, and cnn_mobilenet_v2 does not explain its matches
 
 
 def test_a_failed_episode_replays_step_for_step_with_its_images_and_its_lost_steps():
