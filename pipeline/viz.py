@@ -143,7 +143,7 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
         ax.set_xticks([])
         ax.set_yticks([])
     if title:
-        axes[0, 0].set_title(f"{title}\n{axes[0, 0].get_title()}", fontsize=7)
+        fig.suptitle(title, fontsize=8)
     return _saved(fig, path, dpi=90)
 
 
