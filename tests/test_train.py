@@ -48,6 +48,7 @@ def test_tiny_warm_start_run_writes_logs_plots_and_resumes(tmp_path, demos):
         assert (out / name).stat().st_size > 0, name
     failed = json.loads((out / "final_eval.json").read_text())["eval_failed_seeds"]
     assert failed == ([] if first["eval_success_rate"] == 1 else [EVAL_SEED_OFFSET])
+    assert (out / f"failed_final_eval_{EVAL_SEED_OFFSET}.png").is_file() == bool(failed)  # drawn from its re-run
     episode_rows = rows(out / "train_episodes.csv")
     assert len(episode_rows) == 1 and [int(r["online_episodes"]) for r in rows(out / "eval.csv")] == [0, 1]
     warmstart = json.loads((out / "final_eval.json").read_text())["warmstart"]

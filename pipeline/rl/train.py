@@ -15,7 +15,9 @@ The loop, top to bottom (``train``):
    held-out seeds, a checkpoint, CSV logs and plots; at the end a final evaluation on
    ``final_eval_episodes`` held-out episodes: ``final_eval.json`` (with the failed seeds) and
    ``actions_final_eval.png`` (matcher-state agents; ``evaluation.save_action_picture``: the first
-   failure's actions beside the IBVS law's).
+   failure's actions beside the IBVS law's), and that failure run again with its images:
+   ``failed_final_eval_SEED.png`` and, for matchers that explain their matches,
+   ``explained_final_eval_SEED.png`` (``evaluation.save_failure_pictures``).
 
 Ctrl-C saves a checkpoint at the last finished episode; ``resume`` continues from there with the
 same episode count and seeds. The checkpoint is replaced atomically (a SIGKILL leaves the previous
@@ -36,7 +38,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from pipeline.evaluation import EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate, save_action_picture
+from pipeline.evaluation import (EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate, replay_recorded,
+                                 save_action_picture, save_failure_pictures)
 from pipeline.perception import MatcherName, matcher_settings
 from pipeline.perception.servo_state import scale_settings, state_layout
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
@@ -348,6 +351,11 @@ def train(cfg: TrainConfig) -> dict:
         result["eval_failed_seeds"] = [e.seed for e in episodes if not e.success]
         if episodes and episodes[0].actions:  # the matcher state's trace (the pixel env has no matcher)
             save_action_picture(cfg.out / "actions_final_eval.png", "final eval", episodes)
+            failed = next((e for e in episodes if not e.success), None)
+            if failed is not None:
+                save_failure_pictures(cfg.out, "final_eval", failed,
+                                      replay_recorded(eval_env, agent_policy(agent), failed),
+                                      getattr(eval_env, "matcher", None))
         (cfg.out / "final_eval.json").write_text(json.dumps(result, indent=2))
     env.close()
     if eval_env is not env:
