@@ -164,7 +164,8 @@ def save_failure_pictures(out: Path, name: str, evaluated: Episode, replay: Epis
     rows = []
     for i in sorted({*lost[:1], len(replay.images) - 1}):
         off = np.hypot(*(np.asarray(replay.matched_px[i]) - replay.true_px[i]))
-        state = f"state's match {off:.0f} px off" + (", reloc." if i in moved else "")
+        state = (f"state's match {off:.0f} px off" if np.isfinite(off) else "no state match") + (
+            ", reloc." if i in moved else "")
         rows.append(dict(goal_image=replay.goal_image, template_box=TEMPLATE_BOX, image=replay.images[i],
                          explanation=matcher.explain(torch.from_numpy(replay.images[i])[None], prepared),
                          true_px=replay.true_px[i], label=f"step {i} ({state}):"))
