@@ -102,7 +102,7 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
     Left: the goal picture, the template's box in yellow and the look-alikes cut out in red, each with its
     fused NCC at the match. Right: the image, the matched box (the template's size times sigma) with the
     part that scored it on the finest tap shaded, the target's outline in yellow; the title lists each
-    tap's best part and its NCC."""
+    tap's NCC there and, for halves, the part that scored it."""
     from matplotlib.patches import Rectangle
 
     fig, axes = plt.subplots(len(rows), 2, figsize=(7.2, 3.3 * len(rows)), squeeze=False)
@@ -134,9 +134,10 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
         t0, t1, l0, l1 = HALF_SPANS[finest]
         image_ax.add_patch(Rectangle((left + l0 * w, top + t0 * h), (l1 - l0) * w, (t1 - t0) * h, color="cyan",
                                      alpha=0.3, lw=0))
-        taps = ", ".join(f"{tap}: {part} {max(explanation.part_scores[tap]):.2f}" for tap, part in best.items())
+        taps = ", ".join(f"{tap}{'' if part == 'whole' else ' ' + part} {max(explanation.part_scores[tap]):.2f}"
+                         for tap, part in best.items())
         image_ax.set_title(f"{row.get('label', '')} match {score:.2f}, sigma {sigma:.2f}\n"
-                           f"best part per tap: {taps}", fontsize=7)
+                           f"NCC per tap (its best part): {taps}", fontsize=7)
         image_ax.set_xlim(0, image.shape[1])
         image_ax.set_ylim(image.shape[0], 0)
     for ax in axes.flat:
