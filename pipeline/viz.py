@@ -134,10 +134,10 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
         t0, t1, l0, l1 = HALF_SPANS[finest]
         image_ax.add_patch(Rectangle((left + l0 * w, top + t0 * h), (l1 - l0) * w, (t1 - t0) * h, color="cyan",
                                      alpha=0.3, lw=0))
-        taps = ", ".join(f"{tap}{'' if part == 'whole' else ' ' + part} {max(explanation.part_scores[tap]):.2f}"
+        taps = ", ".join(f"{tap}: {'' if part == 'whole' else part + ' '}{max(explanation.part_scores[tap]):.2f}"
                          for tap, part in best.items())
         image_ax.set_title(f"{row.get('label', '')} match {score:.2f}, sigma {sigma:.2f}\n"
-                           f"NCC per tap (its best part): {taps}", fontsize=7)
+                           f"NCC per tap (features[module]: [best part] NCC) {taps}", fontsize=7)
         image_ax.set_xlim(0, image.shape[1])
         image_ax.set_ylim(image.shape[0], 0)
     for ax in axes.flat:
