@@ -137,7 +137,7 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
         taps = ", ".join(f"{tap}: {'' if part == 'whole' else part + ' '}{max(explanation.part_scores[tap]):.2f}"
                          for tap, part in best.items())
         image_ax.set_title(f"{row.get('label', '')} match {score:.2f}, sigma {sigma:.2f}\n"
-                           f"NCC per tap (features[module]: [best part] NCC) {taps}", fontsize=7)
+                           f"NCC per tap: {taps}", fontsize=7)
         image_ax.set_xlim(0, image.shape[1])
         image_ax.set_ylim(image.shape[0], 0)
     for ax in axes.flat:
