@@ -114,6 +114,21 @@ def save_action_picture(path: Path, name: str, episodes: list[Episode], ibvs_gai
                              title=f"{name}, seed {episode.seed} ({outcome})")
 
 
+def save_episode_strip(path: Path, episode: Episode, title: str, include: list[int] = ()) -> Path:
+    """``viz.save_servo_strip`` of a recorded episode: frames spread over it plus ``include`` and its first
+    relocalised one, each with the true target, the state's match and its score."""
+    from pipeline.viz import pick_frames, save_servo_strip
+    from tasks.ur5e import WRIST_CAMERA_SIZE
+
+    moved = [i for i, relocalised in enumerate(episode.relocalised) if relocalised]
+    idx = pick_frames(len(episode.images), include=[*include, *moved[:1]])
+    return save_servo_strip(path, [episode.images[i] for i in idx], idx, episode.template,
+                            (WRIST_CAMERA_SIZE / 2, WRIST_CAMERA_SIZE / 2), [episode.true_px[i] for i in idx],
+                            matched_px=[episode.matched_px[i] for i in idx], scores=[episode.scores[i] for i in idx],
+                            relocalised=[episode.relocalised[i] for i in idx] if episode.relocalised else None,
+                            title=title)
+
+
 def replay_recorded(env, policy: Policy, episode: Episode) -> Episode:
     """``episode``'s seed run again on ``env`` by ``policy``, its images recorded (``run_episodes``' record):
     pictures of an episode that the evaluation did not record. Every controller but ``random`` (whose
@@ -140,7 +155,7 @@ def save_failure_pictures(out: Path, name: str, evaluated: Episode, replay: Epis
     image, ``explained_NAME_SEED.png``: why the matcher's own match went where it did at the first lost
     step and the last step (``viz.save_match_explanations``, the true target circled)."""
     from pipeline.perception.servo_state import goal_contexts
-    from pipeline.viz import pick_frames, save_match_explanations, save_servo_strip
+    from pipeline.viz import save_match_explanations
     from tasks.ur5e import WRIST_CAMERA_SIZE
     from tasks.visual_servo import TEMPLATE_BOX, UR5eVisualServoEnv
 
@@ -150,13 +165,7 @@ def save_failure_pictures(out: Path, name: str, evaluated: Episode, replay: Epis
     title = f"{name}, seed {evaluated.seed}: failed, final error {evaluated.final_px_error:.1f} px"
     if not replays(evaluated, replay):
         title += f" (its re-run, drawn here, ended {replay.final_px_error:.1f} px off after {replay.length} steps)"
-    idx = pick_frames(len(replay.images), include=[*lost[:1], *moved[:1]])
-    paths = [save_servo_strip(out / f"failed_{name}_{evaluated.seed}.png", [replay.images[i] for i in idx], idx,
-                              replay.template, (WRIST_CAMERA_SIZE / 2, WRIST_CAMERA_SIZE / 2),
-                              [replay.true_px[i] for i in idx], matched_px=[replay.matched_px[i] for i in idx],
-                              scores=[replay.scores[i] for i in idx],
-                              relocalised=[replay.relocalised[i] for i in idx] if replay.relocalised else None,
-                              title=title)]
+    paths = [save_episode_strip(out / f"failed_{name}_{evaluated.seed}.png", replay, title, include=lost[:1])]
     if matcher is None or not hasattr(matcher, "explain") or replay.goal_image is None:
         return paths
     goal = torch.from_numpy(replay.goal_image)[None]

@@ -45,17 +45,17 @@ from tqdm import tqdm  # noqa: E402
 from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_table, controller_factory,  # noqa: E402
                                  evaluate, evaluate_on_ray, final_error_comparison, final_error_table,
                                  make_controller, markdown_table, replay_recorded, save_action_picture,
-                                 save_failure_pictures)
+                                 save_episode_strip, save_failure_pictures)
 from pipeline.perception import MatcherName, TemplateMatcher, make_matcher  # noqa: E402
 from pipeline.perception.goal_registration import GoalRegistration  # noqa: E402
 from pipeline.perception.servo_state import (DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, SCALE_SOURCES, goal_contexts,  # noqa: E402
                                              relocalise_problem, scale_matcher_problem)
 from pipeline.distributed import with_ray_default  # noqa: E402
 from pipeline.servo_env import default_matcher, make_servo_env  # noqa: E402
-from pipeline.viz import pick_frames, save_psi_plot, save_registration_views, save_servo_strip  # noqa: E402
+from pipeline.viz import save_psi_plot, save_registration_views  # noqa: E402
 from tasks import Variant  # noqa: E402
 from tasks.visual_servo import CONTROL_MODES, UNCALIBRATED_VARIANTS, variant_action_dim  # noqa: E402
-from tasks.ur5e import HOME_CAMERA_HEIGHT, WRIST_CAMERA_SIZE  # noqa: E402
+from tasks.ur5e import HOME_CAMERA_HEIGHT  # noqa: E402
 
 
 @dataclass
@@ -211,12 +211,7 @@ def main(argv=None) -> dict:
             results[name] = summary
             episodes_by_name[name] = episodes
             first = episodes[0]
-            idx = pick_frames(len(first.images), include=[i for i, moved in enumerate(first.relocalised) if moved][:1])
-            save_servo_strip(args.out / f"strip_{name}.png", [first.images[i] for i in idx], idx, first.template,
-                             (WRIST_CAMERA_SIZE / 2, WRIST_CAMERA_SIZE / 2), [first.true_px[i] for i in idx],
-                             matched_px=[first.matched_px[i] for i in idx], scores=[first.scores[i] for i in idx],
-                             relocalised=[first.relocalised[i] for i in idx] if first.relocalised else None,
-                             title=f"{name}, seed {first.seed}")
+            save_episode_strip(args.out / f"strip_{name}.png", first, f"{name}, seed {first.seed}")
             save_action_picture(args.out / f"actions_{name}.png", name, episodes, args.ibvs_gain)
             if picture_matcher is not None:
                 save_registration_picture(args.out / f"registration_{name}.png", first, picture_matcher)
