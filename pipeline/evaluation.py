@@ -176,7 +176,8 @@ def save_failure_pictures(out: Path, name: str, evaluated: Episode, replay: Epis
         state = (f"state's match {off:.0f} px off" if np.isfinite(off) else "no state match") + (
             ", reloc." if i in moved else "")
         rows.append(dict(goal_image=replay.goal_image, template_box=TEMPLATE_BOX, image=replay.images[i],
-                         explanation=matcher.explain(torch.from_numpy(replay.images[i])[None], prepared),
+                         explanation=matcher.explain(torch.from_numpy(replay.images[i])[None], prepared,
+                                                     target_px=tuple(replay.true_px[i])),
                          true_px=replay.true_px[i], label=f"step {i} ({state}):"))
     title = f"{name}, seed {evaluated.seed} (failed): the matcher's own match in cyan"
     paths.append(save_match_explanations(out / f"explained_{name}_{evaluated.seed}.png", rows, title=title))

@@ -14,7 +14,6 @@ import numpy as np  # noqa: E402
 
 if TYPE_CHECKING:
     from pipeline.perception.goal_registration import RegistrationCurve
-    from pipeline.perception.hierarchical import MatchExplanation
 
 
 def _saved(fig, path: Path, dpi: int = 110) -> Path:
@@ -96,13 +95,14 @@ HALF_SPANS = {"whole": (0, 1, 0, 1), "top": (0, 0.5, 0, 1), "bottom": (0.5, 1, 0
 
 
 def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -> Path:
-    """One row per match explained (``HierarchicalNCCMatcher.explain``). Each row is a dict with
+    """One row per match explained (an NCC matcher's ``explain``). Each row is a dict with
     ``goal_image``, ``template_box`` (x, y, w, h px in it), ``image``, ``explanation`` and optionally
     ``target_mask`` (bool (H, W)), ``true_px`` (the target's centre (x, y), circled in red) and ``label``.
     Left: the goal picture, the template's box in yellow and the look-alikes cut out in red, each with its
     fused NCC at the match. Right: the image, the matched box (the template's size times sigma) with the
-    part that scored it on the finest tap shaded, the target's outline in yellow; the title lists each
-    tap's NCC there and, for halves, the part that scored it."""
+    part that scored it on the finest tap shaded, the target's outline in yellow; the title gives the
+    best score near the true target where the explanation has one (``MatchExplanation.target_score``) and
+    lists each tap's NCC at the match and, for halves, the part that scored it."""
     from matplotlib.patches import Rectangle
 
     fig, axes = plt.subplots(len(rows), 2, figsize=(7.2, 3.3 * len(rows)), squeeze=False)
@@ -136,7 +136,9 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
                                      alpha=0.3, lw=0))
         taps = ", ".join(f"{tap}: {'' if part == 'whole' else part + ' '}{max(explanation.part_scores[tap]):.2f}"
                          for tap, part in best.items())
-        image_ax.set_title(f"{row.get('label', '')} match {score:.2f}, sigma {sigma:.2f}\n"
+        target = explanation.target_score
+        target = "" if target is None else f", target {target:.2f}" if np.isfinite(target) else ", target off the grid"
+        image_ax.set_title(f"{row.get('label', '')} match {score:.2f}{target}, sigma {sigma:.2f}\n"
                            f"NCC per tap: {taps}", fontsize=7)
         image_ax.set_xlim(0, image.shape[1])
         image_ax.set_ylim(image.shape[0], 0)

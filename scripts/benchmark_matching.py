@@ -5,13 +5,13 @@
     python scripts/benchmark_matching.py --variant realistic     # the task's realistic scenes
     python scripts/benchmark_matching.py --pairs ../shared/data/KTMdata   # real image pairs
 
-Scenes: writes results.json, table.md, examples.png, config.json and, per hierarchical method
-(hncc_*, cnn_*_verified), explained_NAME.png (the look-alikes cut out of each goal picture and the
-part of the template that scored the match, on misses and hits) into --out (see
+Scenes: writes results.json, table.md, examples.png, config.json and, per CNN method (cnn_*, hncc_*),
+explained_NAME.png (the look-alikes cut out of each goal picture, the part of the template that scored
+the match and the best score near the target, on misses and hits) into --out (see
 ``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
 {"methods": {NAME: {"match_rate": ..., "ms_per_match": ... (median), "ms_per_match_mean": ...}}, "host": ...}.
 Real pairs (``--pairs``, see ``pipeline.perception.real_pairs``): writes results.json, success.png,
-config.json and, per hierarchical method, explained_NAME.png (misses at IoU 0.5 first); prints the
+config.json and, per CNN method, explained_NAME.png (misses at IoU 0.5 first); prints the
 success AUC over IoU thresholds 0, 0.05, ..., 1, the centre-in-box rate and ms per match per method,
 last line {"methods": {NAME: {"auc": ..., "hit_rate": ..., "ms_per_match": ...}}, "host": ...}.
 
@@ -134,13 +134,16 @@ def with_ratio_to_pixel_ncc(methods: dict) -> dict:
 
 def slow_on_pairs_note(matcher: TemplateMatcher) -> str | None:
     """What to expect before a scale-searching, verifying hncc matcher runs on real photographs (up to
-    1280 x 720 px: a median 2.2 s per KTM pair at 1 thread here, stop 31), and the faster setting."""
+    1280 x 720 px: a median 2.2 s per KTM pair at 1 thread here, stop 31; the halves 8-25 s, stop 33), and
+    the faster setting."""
     if not isinstance(matcher, HierarchicalNCCMatcher) or not matcher.estimates_scale or matcher.verification is None:
         return None
-    return (f"note: {matcher.name} searches {len(matcher.scales)} scales and verifies ambiguous peaks: on the KTM "
-            "photographs that took a median 2.2 s per pair at 1 thread (the 200 pairs about 12 min); "
-            "--hncc-scales 1.0 --no-hncc-verify took 0.46 s, and scored higher there for hncc and its look-alikes "
-            "(docs/design.md, 'Real image pairs')")
+    cost = ("scores four halves of every template: on the KTM photographs that took 8-25 s per pair at 1 thread on "
+            "a busy host (the 200 pairs an hour or more)" if matcher.parts == "halves" else
+            "on the KTM photographs that took a median 2.2 s per pair at 1 thread (the 200 pairs about 12 min)")
+    return (f"note: {matcher.name} searches {len(matcher.scales)} scales and verifies ambiguous peaks, and {cost}; "
+            "--hncc-scales 1.0 --no-hncc-verify took 0.46 s for the whole template, and scored higher there for hncc "
+            "and its look-alikes (docs/design.md, 'Real image pairs')")
 
 
 def main_pairs(args, config: dict) -> None:
@@ -153,7 +156,7 @@ def main_pairs(args, config: dict) -> None:
         if (note := slow_on_pairs_note(matcher)) is not None:
             print(note, file=sys.stderr)
         results[name] = run_on_pairs(matcher, pairs)
-        if isinstance(matcher, HierarchicalNCCMatcher):
+        if hasattr(matcher, "explain"):
             explained_pairs(matcher, pairs, results[name]["iou"], args.out / f"explained_{name}.png", args.examples)
         methods[name] = {k: round(results[name][k], 4 if k != "ms_per_match" else 2)
                          for k in ("auc", "hit_rate", "ms_per_match")}
@@ -204,7 +207,7 @@ def main() -> None:
     cnn_first = sorted(predictions, key=lambda n: not n.startswith(DEEP_PREFIXES))
     example_grid(frames, {n: predictions[n] for n in cnn_first}, args.out / "examples.png", args.examples)
     for name, matcher in matchers.items():
-        if isinstance(matcher, HierarchicalNCCMatcher):
+        if hasattr(matcher, "explain"):
             explained_grid(matcher, frames, predictions[name], args.out / f"explained_{name}.png", args.examples)
     methods = {n: {"match_rate": round(s["match_rate"], 4), "ms_per_match": round(s["ms_per_match"], 2),
                    "ms_per_match_mean": round(s["ms_per_match_mean"], 2)} for n, s in summaries.items()}

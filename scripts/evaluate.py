@@ -18,9 +18,10 @@ matcher state, and the true pixel error) to --out, and on 3-axis variants with t
 registration registration_NAME.png (what the registration compared at the first episode's first,
 first relocalised and last steps). Up to --explain-failures failed episodes per controller (not
 ``random``) are run again with their images recorded: failed_NAME_SEED.png (a servo strip with the
-first step whose match was lost) and, for matchers that explain their matches (hncc_*,
-cnn_*_verified) on tasks with a goal image, explained_NAME_SEED.png (the look-alikes cut out of the
-goal picture and the part of the template that scored the match, at that step and the last).
+first step whose match was lost) and, for matchers that explain their matches (cnn_*, hncc_*) on
+tasks with a goal image, explained_NAME_SEED.png (the look-alikes cut out of the goal picture, the part
+of the template that scored the match and the best score near the true target, at that step and the
+last). Each re-run costs one more episode.
 Prints one JSON line per controller, one with the final-error comparison, the last line being all
 summaries together. With ``--by-psi`` (uncalibrated variants) the episodes are also binned by the
 camera mount's |psi| (30 deg bins): by_psi.json, by_psi.md and by_psi.png (success rate and median

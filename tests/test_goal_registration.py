@@ -317,7 +317,8 @@ def test_every_script_refuses_a_matcher_without_a_scale_estimate_on_a_three_axis
 
 def test_evaluate_draws_what_the_registration_compared_on_three_axis_variants_only_and_explains_failures(tmp_path):
     """Held-out 1,000,118 fails under IBVS on the realistic scenes: besides the registration picture, its
-    re-run is drawn (failed_ibvs_SEED.png) and the matcher explains its matches (explained_ibvs_SEED.png)."""
+    re-run is drawn (failed_ibvs_SEED.png) and the matcher explains its matches (explained_ibvs_SEED.png), as
+    the default task's cnn_mobilenet_v2 does."""
     import evaluate
 
     evaluate.main(["--variant", "realistic", "--controllers", "ibvs", "--episodes", "1", "--seed-offset", "1000118",
@@ -328,9 +329,9 @@ def test_evaluate_draws_what_the_registration_compared_on_three_axis_variants_on
     evaluate.main(["--controllers", "ibvs", "expert", "--episodes", "1", "--seed-offset", "1000013", "--threads", "1",
                    "--out", str(tmp_path / "default")])
     drawn = {path.name for path in (tmp_path / "default").glob("*.png")}
-    assert {"strip_ibvs.png", "strip_expert.png", "failed_ibvs_1000013.png"} <= drawn
-    assert not any(name.startswith(("registration_", "explained_")) for name in drawn)  # a 2-axis state registers
-    # nothing, and cnn_mobilenet_v2 does not explain its matches
+    assert {"strip_ibvs.png", "strip_expert.png", "failed_ibvs_1000013.png", "explained_ibvs_1000013.png"} <= drawn
+    assert not any(name.startswith("registration_") for name in drawn)  # a 2-axis state registers nothing
+    assert not any(name.startswith("explained_expert") for name in drawn)  # and the expert did not fail
 
 
 def test_a_failed_episode_replays_step_for_step_with_its_images_and_its_lost_steps():

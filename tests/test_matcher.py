@@ -506,6 +506,27 @@ def test_explain_shows_the_look_alikes_cut_out_and_adds_up_to_the_match_score(tm
     assert two[1] == one[1] and two[0] > 1.8 * one[0]  # a row per explanation
 
 
+def test_explain_scores_the_true_target_s_place_beside_the_match(cnn, hncc):
+    """Given the true target's centre, an explanation says how the matcher scored that place: the paper's
+    matcher finds the noisy target (its place scores the match's score) and scores the look-alike below it;
+    hncc takes the look-alike, scoring the target's place below its match."""
+    picture, image, template = look_alike_in_picture(2, 15)
+    image, template = torch.from_numpy(image)[None], torch.from_numpy(template)[None]
+    target, look_alike = (76, 166), (186, 56)
+    prepared = cnn.prepare(template)
+    explanation = cnn.explain(image, prepared, target_px=target)
+    assert explanation.match[:3] == pytest.approx(tuple(cnn.match_batch(image, prepared)[0].tolist()), abs=1e-6)
+    assert explanation.match[3] == 1.0 and explanation.part_names == ("whole",)
+    assert np.hypot(explanation.match[0] - target[0], explanation.match[1] - target[1]) < 2
+    assert explanation.target_score == pytest.approx(explanation.match[2], abs=0.01)
+    assert 0.5 < cnn.explain(image, prepared, target_px=look_alike).target_score < explanation.match[2] - 0.02
+    assert cnn.explain(image, prepared).target_score is None
+    prepared = hncc.prepare(template)
+    explanation = hncc.explain(image, prepared, target_px=target)
+    assert np.hypot(explanation.match[0] - look_alike[0], explanation.match[1] - look_alike[1]) < 4
+    assert explanation.target_score < explanation.match[2] - 0.05
+
+
 def test_hncc_refuses_bad_settings():
     with pytest.raises(ValueError, match="one non-negative weight per tap"):
         HierarchicalNCCMatcher(MultiTapExtractor(torchvision.models.mobilenet_v2().features, ("0",), (0,) * 3,

@@ -173,11 +173,13 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     assert "hncc_mobilenet_v2_lookalikes need each template's goal image" in done.stderr
     assert not (tmp_path / "out" / "results.json").exists()
     subprocess.run([sys.executable, str(script), "--variant", "realistic", "--scenes", "2", "--frames",
-                    str(tmp_path / "new.npz"), "--methods", "pixel_ncc", "hncc_mobilenet_v2_lookalikes", "--examples",
-                    "2", "--threads", "1", "--out", str(tmp_path / "out")], capture_output=True, text=True, check=True)
+                    str(tmp_path / "new.npz"), "--methods", "pixel_ncc", "cnn_mobilenet_v2", "hncc_mobilenet_v2_lookalikes",
+                    "--examples", "2", "--threads", "1", "--out", str(tmp_path / "out")], capture_output=True, text=True,
+                   check=True)
     written = {path.name for path in (tmp_path / "out").iterdir()}
-    assert {"results.json", "examples.png", "explained_hncc_mobilenet_v2_lookalikes.png"} <= written
-    assert not any(name.startswith("explained_pixel") for name in written)  # only hncc matchers explain
+    assert {"results.json", "examples.png", "explained_hncc_mobilenet_v2_lookalikes.png",
+            "explained_cnn_mobilenet_v2.png"} <= written
+    assert not any(name.startswith("explained_pixel") for name in written)  # only the CNN matchers explain
 
 
 def test_a_scale_searching_verified_hncc_is_announced_as_slow_before_real_pairs():
@@ -191,6 +193,8 @@ def test_a_scale_searching_verified_hncc_is_announced_as_slow_before_real_pairs(
     from benchmark_matching import slow_on_pairs_note
 
     assert "--hncc-scales 1.0 --no-hncc-verify" in slow_on_pairs_note(make_matcher("hncc_mobilenet_v2_lookalikes"))
+    assert "four halves" in slow_on_pairs_note(make_matcher("hncc_mobilenet_v2_halves"))
+    assert "four halves" not in slow_on_pairs_note(make_matcher("hncc_mobilenet_v2_lookalikes"))
     assert slow_on_pairs_note(make_matcher("hncc_mobilenet_v2_lookalikes", scales=(1.0,))) is None
     assert slow_on_pairs_note(make_matcher("hncc_mobilenet_v2", verification=None)) is None
     assert slow_on_pairs_note(make_matcher("pixel_ncc")) is None

@@ -270,9 +270,10 @@ def example_rows(hits: np.ndarray, n_rows: int) -> np.ndarray:
 
 
 def explained_grid(matcher, frames: Frames, predictions: np.ndarray, path: Path, n_rows: int = 6) -> None:
-    """PNG of ``HierarchicalNCCMatcher.explain`` on up to half misses, the rest hits of ``predictions``
-    ((N, 3) x, y, score px): per frame, the look-alikes cut out of the goal picture and the part of
-    the template that scored the match (``viz.save_match_explanations``)."""
+    """PNG of an NCC matcher's ``explain`` on up to half misses, the rest hits of ``predictions``
+    ((N, 3) x, y, score px): per frame, the look-alikes cut out of the goal picture, the part of the
+    template that scored the match and the best score near the target's centroid
+    (``viz.save_match_explanations``)."""
     from pipeline.viz import save_match_explanations
 
     hits = hits_of(predictions, frames)
@@ -281,7 +282,8 @@ def explained_grid(matcher, frames: Frames, predictions: np.ndarray, path: Path,
         window = slice(index, index + 1)
         context = frames.template_contexts(window) if frames.goal_images is not None else None
         explanation = matcher.explain(torch.from_numpy(frames.images[index])[None],
-                                      frames.prepared_templates(matcher, window))
+                                      frames.prepared_templates(matcher, window),
+                                      target_px=tuple(frames.centroids[index].tolist()))
         rows.append(dict(goal_image=frames.goal_images[index] if context is not None else frames.templates[index],
                          template_box=context.boxes[0].tolist() if context is not None else
                          (0, 0, *frames.templates.shape[2:0:-1]),

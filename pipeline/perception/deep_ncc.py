@@ -19,6 +19,7 @@ import torch.nn.functional as F
 
 from pipeline.perception.backbones import FeatureExtractor
 from pipeline.perception.base import TemplateMatcher
+from pipeline.perception.explanation import MatchExplanation, best_score_near
 from pipeline.perception.ncc import ncc_map, refined_peak
 
 
@@ -81,3 +82,24 @@ class DeepNCCMatcher(TemplateMatcher):
         candidates = torch.stack(candidates, 1)  # (B, scales, 3)
         best = candidates[..., 2].argmax(1)
         return candidates[torch.arange(len(best), device=best.device), best].float()
+
+    @torch.inference_mode()
+    def explain(self, image, prepared: TemplateFeatures,
+                target_px: tuple[float, float] | None = None) -> MatchExplanation:
+        """Why ``image`` ((1, H, W, 3) uint8) matched where it did against one prepared template: the match, the
+        layer's NCC at its cell and, given the true target's centre ``target_px`` (x, y px), the best score
+        near it (``MatchExplanation``; sigma is the winning template scale, no parts, no look-alikes)."""
+        images, prepared = self.checked_inputs(image, prepared)
+        if len(images) != 1 or prepared.features[0].shape[0] != 1:
+            raise ValueError(f"explain takes one image and one template, got {len(images)} and "
+                             f"{prepared.features[0].shape[0]}")
+        maps = [scores[0] for scores in self.ncc_maps(images, prepared)]
+        x, y, score = self.match_prepared(images, prepared)[0].tolist()
+        stride = self.extractor.stride
+        scale = max(range(len(maps)), key=lambda k: float(refined_peak(maps[k][None])[2]))  # as match_prepared
+        (h, w), cells = prepared.sizes[scale], maps[scale].shape
+        row = min(max(0, round((y - h / 2) / stride)), cells[0] - 1)
+        col = min(max(0, round((x - w / 2) / stride)), cells[1] - 1)
+        target_score = None if target_px is None else best_score_near(maps, prepared.sizes, stride, 1.0, target_px)
+        return MatchExplanation((x, y, score, self.scales[scale]), scale, ("whole",),
+                                {self.extractor.name: [float(maps[scale][row, col])]}, [], [], target_score)

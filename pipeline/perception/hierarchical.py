@@ -53,6 +53,7 @@ import torch.nn.functional as F
 
 from pipeline.perception.backbones import BACKBONES, MultiTapExtractor
 from pipeline.perception.base import TemplateContext, TemplateMatcher, as_image_batch
+from pipeline.perception.explanation import MatchExplanation, best_score_near
 from pipeline.perception.ncc import CENTRINGS, FeatureMapNCC, TemplateSpectra, refined_peak
 from pipeline.perception.threads import one_thread
 
@@ -199,31 +200,6 @@ class PreparedTemplates:
     """Per template, (n, 4) float x, y, w, h of its look-alikes in its context picture, px (empty: no context)."""
 
 
-@dataclass
-class MatchExplanation:
-    """Why a hierarchical match went where it did, for one image against one template
-    (``HierarchicalNCCMatcher.explain``).
-
-    match: (x, y, score, sigma) as ``match_with_scale`` (px, after any verification); scale: index into
-    the matcher's ``scales`` nearest sigma; part_names: the template's parts (``PART_NAMES``);
-    part_scores: per tap used (its module name), each part's NCC at the match's place on that tap's grid,
-    at that scale, on the first grid (before look-alikes and verification), the fused score taking the
-    best part per tap; look_alike_boxes: (n, 4) x, y, w, h (px of the template's context picture) of the
-    look-alikes cut out (none without context); look_alike_scores: each one's fused NCC at the match's
-    place on the first grid, ``LookAlikes.weight`` times the best of which was subtracted there."""
-    match: tuple[float, float, float, float]
-    scale: int
-    part_names: tuple[str, ...]
-    part_scores: dict[str, list[float]]
-    look_alike_boxes: list[tuple[float, float, float, float]]
-    look_alike_scores: list[float]
-
-    def best_parts(self) -> dict[str, str]:
-        """Per tap, the name of the part that scored the match's place."""
-        return {tap: self.part_names[max(range(len(scores)), key=scores.__getitem__)]
-                for tap, scores in self.part_scores.items()}
-
-
 class HierarchicalNCCMatcher(TemplateMatcher):
     """Fused multi-depth NCC over template scales; see the module docstring. With one scale it makes
     no scale estimate (``estimates_scale`` False; sigma is 1)."""
@@ -364,7 +340,11 @@ class HierarchicalNCCMatcher(TemplateMatcher):
     def fused_maps(self, images: torch.Tensor, prepared: PreparedTemplates) -> tuple[list[torch.Tensor], int]:
         """One fused (B, H', W') NCC map per scale on the finest used tap's grid, and that grid's stride
         (px); with look-alikes prepared, less ``LookAlikes.weight`` x the best look-alike's map."""
-        maps = self._feature_maps(images, prepared)
+        return self._fused_less_look_alikes(self._feature_maps(images, prepared), prepared)
+
+    def _fused_less_look_alikes(self, maps: dict[int, FeatureMapNCC],
+                                prepared: PreparedTemplates) -> tuple[list[torch.Tensor], int]:
+        """``fused_maps`` of the images' feature maps ``maps`` (``_feature_maps``)."""
         fused, fine = self._fused(maps, prepared)
         if prepared.count == 1 and prepared.look_alikes and prepared.look_alikes[0] is not None:
             look_alikes = prepared.look_alikes[0]  # one template's look-alikes, each against every image at once
@@ -520,10 +500,12 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         return verified[best]
 
     @torch.inference_mode()
-    def explain(self, image, prepared: PreparedTemplates) -> MatchExplanation:
+    def explain(self, image, prepared: PreparedTemplates,
+                target_px: tuple[float, float] | None = None) -> MatchExplanation:
         """Why ``image`` ((1, H, W, 3) uint8) matched where it did against one prepared template: the match,
-        each part's NCC per tap and each look-alike's fused NCC at its place (``MatchExplanation``). Costs
-        about two matches: for pictures and debugging, not the servo loop."""
+        each part's NCC per tap, each look-alike's fused NCC at its place and, given the true target's centre
+        ``target_px`` (x, y px), the best first-grid score near it (``MatchExplanation``). Costs about
+        three matches: for pictures and debugging, not the servo loop."""
         images, prepared = self.checked_inputs(image, prepared)
         if len(images) != 1 or prepared.count != 1:
             raise ValueError(f"explain takes one image and one template, got {len(images)} and {prepared.count}")
@@ -547,7 +529,13 @@ class HierarchicalNCCMatcher(TemplateMatcher):
             row, col = _place_cell(x, y, fine, size, prepared.enlarge, tuple(theirs[scale].shape[-2:]))
             look_alike_scores = theirs[scale][:, row, col].tolist()
         boxes = prepared.look_alike_boxes[0].tolist() if prepared.look_alike_boxes else []
-        return MatchExplanation(tuple(match.tolist()), scale, names, part_scores, boxes, look_alike_scores)
+        target_score = None
+        if target_px is not None:
+            fused, fine = self._fused_less_look_alikes(maps, prepared)
+            target_score = best_score_near([scores[0] for scores in fused], prepared.sizes, fine, prepared.enlarge,
+                                           target_px)
+        return MatchExplanation(tuple(match.tolist()), scale, names, part_scores, boxes, look_alike_scores,
+                                target_score)
 
     def match_prepared(self, images: torch.Tensor, prepared: PreparedTemplates) -> torch.Tensor:
         return self.match_with_scale(images, prepared)[:, :3]

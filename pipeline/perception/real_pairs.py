@@ -139,10 +139,10 @@ def run_on_pairs(matcher: TemplateMatcher, pairs: list[ImagePair]) -> dict:
 
 
 def explained_pairs(matcher, pairs: list[ImagePair], iou: np.ndarray, path: Path, n_rows: int = 6) -> None:
-    """PNG of ``HierarchicalNCCMatcher.explain`` on up to half misses (IoU <= 0.5 in ``iou``, per pair), the
+    """PNG of an NCC matcher's ``explain`` on up to half misses (IoU <= 0.5 in ``iou``, per pair), the
     rest hits: per pair, the frm1 picture with the template's box and the look-alikes cut out of it, and the
-    frm2 image with the matched box, the part that scored it and the true box's centre circled
-    (``viz.save_match_explanations``)."""
+    frm2 image with the matched box, the part that scored it, the true box's centre circled and the best
+    score near it (``viz.save_match_explanations``)."""
     from pipeline.perception.benchmark import example_rows
     from pipeline.viz import save_match_explanations
 
@@ -152,9 +152,11 @@ def explained_pairs(matcher, pairs: list[ImagePair], iou: np.ndarray, path: Path
         pair = pairs[index]
         prepared = matcher.prepare_in_context(torch.from_numpy(pair.template())[None], pair.template_context())
         x, y, w, h = pair.true_box
+        centre = (x + w / 2, y + h / 2)
         rows.append(dict(goal_image=pair.template_image, template_box=pair.cut_box(), image=pair.search_image,
-                         explanation=matcher.explain(torch.from_numpy(pair.search_image)[None], prepared),
-                         true_px=(x + w / 2, y + h / 2),
+                         explanation=matcher.explain(torch.from_numpy(pair.search_image)[None], prepared,
+                                                     target_px=centre),
+                         true_px=centre,
                          label=f"{pair.name}: IoU {iou[index]:.2f}, {'hit' if hits[index] else 'miss'},"))
     save_match_explanations(path, rows, title=matcher.name)
 
