@@ -138,7 +138,7 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
                          for tap, part in best.items())
         target = explanation.target_score
         target = "" if target is None else f", target {target:.2f}" if np.isfinite(target) else ", target off the grid"
-        image_ax.set_title(f"{row.get('label', '')} match {score:.2f}{target}, sigma {sigma:.2f}\n"
+        image_ax.set_title(f"{row.get('label', '')}\nmatch {score:.2f} (sigma {sigma:.2f}){target}\n"
                            f"NCC per tap: {taps}", fontsize=7)
         image_ax.set_xlim(0, image.shape[1])
         image_ax.set_ylim(image.shape[0], 0)
