@@ -101,8 +101,8 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
     Left: the goal picture, the template's box in yellow and the look-alikes cut out in red, each with its
     fused NCC at the match. Right: the image, the matched box (the template's size times sigma) with the
     part that scored it on the finest tap shaded, the target's outline in yellow; the title gives the
-    best score near the true target where the explanation has one (``MatchExplanation.target_score``) and
-    lists each tap's NCC at the match and, for halves, the part that scored it."""
+    best first-grid score near the match and, where the explanation has it, near the true target
+    (``MatchExplanation``), and lists each tap's NCC at the match and, for halves, the part that scored it."""
     from matplotlib.patches import Rectangle
 
     fig, axes = plt.subplots(len(rows), 2, figsize=(7.2, 3.3 * len(rows)), squeeze=False)
@@ -138,7 +138,8 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
                          for tap, part in best.items())
         target = explanation.target_score
         target = "" if target is None else f", target {target:.2f}" if np.isfinite(target) else ", target off the grid"
-        image_ax.set_title(f"{row.get('label', '')}\nmatch {score:.2f} (sigma {sigma:.2f}){target}\n"
+        image_ax.set_title(f"{row.get('label', '')}\nmatch {score:.2f} (sigma {sigma:.2f}); first grid: here "
+                           f"{explanation.first_grid_score:.2f}{target}\n"
                            f"NCC per tap: {taps}", fontsize=7)
         image_ax.set_xlim(0, image.shape[1])
         image_ax.set_ylim(image.shape[0], 0)

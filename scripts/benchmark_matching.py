@@ -7,7 +7,9 @@
 
 Scenes: writes results.json, table.md, examples.png, config.json and, per CNN method (cnn_*, hncc_*),
 explained_NAME.png (the look-alikes cut out of each goal picture, the part of the template that scored
-the match and the best score near the target, on misses and hits) into --out (see
+the match and the best score near the target, on misses and hits) into --out; results.json and table.md
+also sort each CNN method's misses by how its first grid scored the target's place against the match's
+(``benchmark.miss_causes``) (see
 ``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
 {"methods": {NAME: {"match_rate": ..., "ms_per_match": ... (median), "ms_per_match_mean": ...}}, "host": ...}.
 Real pairs (``--pairs``, see ``pipeline.perception.real_pairs``): writes results.json, success.png,
@@ -41,8 +43,8 @@ import tyro  # noqa: E402
 from pipeline.perception import (MATCHER_NAMES, HierarchicalNCCMatcher, MatcherName, TemplateMatcher,  # noqa: E402
                                  make_matcher)
 from pipeline.perception.benchmark import (Frames, batched_ms_per_image, example_grid, explained_grid,  # noqa: E402
-                                           markdown_table, render_frames, run_method, summarise, write_json,
-                                           zoom_frames)
+                                           markdown_table, miss_causes, render_frames, run_method, summarise,
+                                           write_json, zoom_frames)
 from pipeline.perception.real_pairs import explained_pairs, load_pairs, run_on_pairs, success_plot  # noqa: E402
 from pipeline.perception.weights import MissingWeightsError  # noqa: E402
 from tasks import Variant  # noqa: E402
@@ -197,6 +199,8 @@ def main() -> None:
         if hasattr(matcher, "extractor"):
             summaries[name]["layer"] = matcher.extractor.name
             summaries[name]["batched_ms_per_image"] = batched_ms_per_image(matcher, frames)
+        if hasattr(matcher, "explain"):
+            summaries[name]["miss_causes"] = miss_causes(matcher, frames, result["predictions"])
         predictions[name] = result["predictions"]
 
     table = markdown_table(summaries)

@@ -500,6 +500,7 @@ def test_explain_shows_the_look_alikes_cut_out_and_adds_up_to_the_match_score(tm
     best_parts = np.array([max(scores) for scores in explanation.part_scores.values()])
     fused = weights @ best_parts - matcher.look_alikes.weight * max(explanation.look_alike_scores)
     assert explanation.match[2] == pytest.approx(fused, abs=1e-4)
+    assert explanation.first_grid_score == pytest.approx(explanation.match[2], abs=0.02)  # unverified: the same grid
     row = dict(goal_image=picture, template_box=(112, 112, 32, 32), image=image, explanation=explanation)
     one = plt.imread(save_match_explanations(tmp_path / "one.png", [row])).shape
     two = plt.imread(save_match_explanations(tmp_path / "two.png", [row, row | dict(label="again")])).shape
@@ -520,11 +521,36 @@ def test_explain_scores_the_true_target_s_place_beside_the_match(cnn, hncc):
     assert np.hypot(explanation.match[0] - target[0], explanation.match[1] - target[1]) < 2
     assert explanation.target_score == pytest.approx(explanation.match[2], abs=0.01)
     assert 0.5 < cnn.explain(image, prepared, target_px=look_alike).target_score < explanation.match[2] - 0.02
+    assert explanation.first_grid_score == pytest.approx(explanation.match[2], abs=0.01)
     assert cnn.explain(image, prepared).target_score is None
     prepared = hncc.prepare(template)
     explanation = hncc.explain(image, prepared, target_px=target)
     assert np.hypot(explanation.match[0] - look_alike[0], explanation.match[1] - look_alike[1]) < 4
-    assert explanation.target_score < explanation.match[2] - 0.05
+    assert explanation.target_score < explanation.first_grid_score - 0.05
+    assert hncc.explain(image, prepared, target_px=(2, 2)).target_score == -np.inf  # no 32 px template centres there
+
+
+def test_benchmark_misses_are_sorted_by_the_target_s_score_against_the_match_s(hncc):
+    """hncc takes the look-alike: a miss whose target's place the first grid scored below the match's; the same
+    image with the target's mask moved into a corner, where no template centre lies, is a miss off the grid."""
+    from pipeline.perception.benchmark import MISS_CAUSES, Frames, miss_causes, miss_causes_table
+
+    _, image, template = look_alike_in_picture(2, 15)
+    masks = np.zeros((2, *image.shape[:2]), bool)
+    masks[0, 150:182, 60:92] = True
+    masks[1, :4, :4] = True
+    frames = Frames(seeds=np.arange(2), images=np.stack([image] * 2), templates=np.stack([template] * 2),
+                    target_masks=masks, centroids=np.array([[76.0, 166.0], [2.0, 2.0]]), light_params=np.zeros((2, 4)),
+                    object_kinds=np.zeros((2, 1), int), object_colours=np.zeros((2, 1, 3)))
+    predictions = np.stack([hncc.match_batch(torch.from_numpy(image)[None], torch.from_numpy(template)[None])[0].numpy()] * 2)
+    causes = miss_causes(hncc, frames, predictions)
+    assert causes["target_off_grid"] == 1 and causes["near_tie"] + causes["clear"] == 1
+    assert causes["verification_moved"] == 0 and causes["margin_median"] > 0.05
+    assert sum(causes[c] for c in MISS_CAUSES) == 2
+    assert "| hncc_mobilenet_v2 | 1 | 0 |" in miss_causes_table({"hncc_mobilenet_v2": {"miss_causes": causes}})
+    hit = predictions.copy()
+    hit[:, :2] = [76.0, 166.0]  # a hit is not a miss
+    assert miss_causes(hncc, frames, hit)["target_off_grid"] == 1 and miss_causes(hncc, frames, hit)["near_tie"] == 0
 
 
 def test_hncc_refuses_bad_settings():

@@ -1,11 +1,13 @@
 """The benchmarks' ground truth and statistics: scenes (rendering is exercised by the script), zoomed
 scenes, real image pairs."""
 
+import json
+
 import cv2
 import numpy as np
 import pytest
 
-from pipeline.perception.benchmark import Frames, hits_of, subsets, target_component, zoom_frames
+from pipeline.perception.benchmark import MISS_CAUSES, Frames, hits_of, subsets, target_component, zoom_frames
 from pipeline.stats import wilson_interval
 from pipeline.perception.real_pairs import ImagePair, box_iou, load_pairs, score_matches
 
@@ -180,6 +182,11 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     assert {"results.json", "examples.png", "explained_hncc_mobilenet_v2_lookalikes.png",
             "explained_cnn_mobilenet_v2.png"} <= written
     assert not any(name.startswith("explained_pixel") for name in written)  # only the CNN matchers explain
+    methods = json.loads((tmp_path / "out" / "results.json").read_text())["methods"]
+    assert "miss_causes" not in methods["pixel_ncc"]
+    for name in ("cnn_mobilenet_v2", "hncc_mobilenet_v2_lookalikes"):  # every miss has its one cause
+        causes = methods[name]["miss_causes"]
+        assert sum(causes[c] for c in MISS_CAUSES) == round(2 * (1 - methods[name]["match_rate"]))
 
 
 def test_a_scale_searching_verified_hncc_is_announced_as_slow_before_real_pairs():

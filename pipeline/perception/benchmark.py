@@ -243,6 +243,53 @@ def summarise(result: dict, frames: Frames, zoom: np.ndarray | None = None) -> d
         breakdown=breakdown)
 
 
+NEAR_TIE = 0.1
+"""A miss whose target's place scored within this below the match's place on the first grid is a near tie
+(``miss_causes``). On the realistic 500 frames hncc's misses split around it: margins' quartiles 0.006 /
+0.051 / 0.124 (docs/design.md, "The true target's score")."""
+MISS_CAUSES = ("target_off_grid", "verification_moved", "near_tie", "clear")
+"""``miss_causes``' bins, in its docstring's order."""
+
+
+def miss_causes(matcher, frames: Frames, predictions: np.ndarray) -> dict:
+    """The misses of ``predictions`` ((N, 3) x, y, score px) of a matcher with ``explain``, sorted by how its
+    first grid scored the target's place (the target mask's centroid) against the match's place
+    (``MatchExplanation.first_grid_score``, ``target_score``): ``target_off_grid``, no template fits there (the
+    image border); ``verification_moved``, the target's place scored higher, so the verification moved the
+    match off it; ``near_tie``, it scored less than ``NEAR_TIE`` below (a look-alike of nearly the target's
+    score, or a peak next to the target but off its mask); ``clear``, further below (a hidden or relit target
+    that barely registers). Also ``margin_median``, the match's place's score less the target's over the
+    misses that have both (None without)."""
+    hits = hits_of(predictions, frames)
+    counts, margins = dict.fromkeys(MISS_CAUSES, 0), []
+    for index in tqdm(np.flatnonzero(~hits), desc=f"scoring {matcher.name}'s misses", unit="frame", leave=False):
+        window = slice(index, index + 1)
+        explanation = matcher.explain(torch.from_numpy(frames.images[index])[None],
+                                      frames.prepared_templates(matcher, window),
+                                      target_px=tuple(frames.centroids[index].tolist()))
+        if not np.isfinite(explanation.target_score):
+            counts["target_off_grid"] += 1
+            continue
+        margin = explanation.first_grid_score - explanation.target_score
+        margins.append(margin)
+        counts["verification_moved" if margin < 0 else "near_tie" if margin < NEAR_TIE else "clear"] += 1
+    return dict(counts, margin_median=float(np.median(margins)) if margins else None)
+
+
+def miss_causes_table(summaries: dict[str, dict]) -> str:
+    """The ``miss_causes`` of the methods that have them, as markdown (empty if none)."""
+    scored = {name: s["miss_causes"] for name, s in summaries.items() if "miss_causes" in s}
+    if not scored:
+        return ""
+    lines = ["", f"Misses by the first grid's score at the target's place against the match's (near tie: within "
+                 f"{NEAR_TIE}):", "", "| method | " + " | ".join(MISS_CAUSES) + " | margin median |",
+             "|---|" + "---|" * (len(MISS_CAUSES) + 1)]
+    for name, causes in scored.items():
+        margin = "-" if causes["margin_median"] is None else f"{causes['margin_median']:.3f}"
+        lines.append(f"| {name} | " + " | ".join(str(causes[c]) for c in MISS_CAUSES) + f" | {margin} |")
+    return "\n".join(lines) + "\n"
+
+
 def markdown_table(summaries: dict[str, dict]) -> str:
     """The Table 1 analogue plus the breakdown, as markdown."""
     lines = ["| method | match rate (%) | 95% Wilson | lost (%) | px error median / p95 | ms/match median / mean / p95 |",
@@ -260,7 +307,7 @@ def markdown_table(summaries: dict[str, dict]) -> str:
         n = next(iter(summaries.values()))["breakdown"][subset]["n"]
         rates = " | ".join(f"{100 * s['breakdown'][subset]['match_rate']:.1f}" for s in summaries.values())
         lines.append(f"| {subset} | {n} | {rates} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + miss_causes_table(summaries)
 
 
 def example_rows(hits: np.ndarray, n_rows: int) -> np.ndarray:

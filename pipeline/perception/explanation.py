@@ -28,16 +28,20 @@ class MatchExplanation:
     first grid (before look-alikes and verification), the fused score taking the best part per layer;
     look_alike_boxes: (n, 4) x, y, w, h (px of the template's context picture) of the look-alikes cut out
     (none without context); look_alike_scores: each one's fused NCC at the match's place on the first grid,
-    ``LookAlikes.weight`` times the best of which was subtracted there; target_score: the best first-grid
-    score (any scale, after the look-alikes) within ``TARGET_RADIUS_PX`` of the true target's centre, when
-    it was given: below the match's score, the matcher preferred another place to the target's; None: no
-    target given."""
+    ``LookAlikes.weight`` times the best of which was subtracted there; first_grid_score: the best first-grid
+    score (any scale, after the look-alikes) within ``TARGET_RADIUS_PX`` of the match, the same measure as
+    target_score, so the two compare even where a verification on a finer grid moved the match or set its
+    score; target_score: that best score near the true target's centre, when it was given (None: not
+    given; -inf: no template fits there, at the image border). Below first_grid_score, the first grid
+    preferred the match's place to the target's; above it, the verification moved the match off a target
+    the first grid preferred."""
     match: tuple[float, float, float, float]
     scale: int
     part_names: tuple[str, ...]
     part_scores: dict[str, list[float]]
     look_alike_boxes: list[tuple[float, float, float, float]]
     look_alike_scores: list[float]
+    first_grid_score: float
     target_score: float | None = None
 
     def best_parts(self) -> dict[str, str]:

@@ -503,8 +503,8 @@ class HierarchicalNCCMatcher(TemplateMatcher):
     def explain(self, image, prepared: PreparedTemplates,
                 target_px: tuple[float, float] | None = None) -> MatchExplanation:
         """Why ``image`` ((1, H, W, 3) uint8) matched where it did against one prepared template: the match,
-        each part's NCC per tap, each look-alike's fused NCC at its place and, given the true target's centre
-        ``target_px`` (x, y px), the best first-grid score near it (``MatchExplanation``). Costs about
+        each part's NCC per tap, each look-alike's fused NCC at its place, the best first-grid score near it
+        and, given the true target's centre ``target_px`` (x, y px), near that (``MatchExplanation``). Costs about
         three matches: for pictures and debugging, not the servo loop."""
         images, prepared = self.checked_inputs(image, prepared)
         if len(images) != 1 or prepared.count != 1:
@@ -529,13 +529,12 @@ class HierarchicalNCCMatcher(TemplateMatcher):
             row, col = _place_cell(x, y, fine, size, prepared.enlarge, tuple(theirs[scale].shape[-2:]))
             look_alike_scores = theirs[scale][:, row, col].tolist()
         boxes = prepared.look_alike_boxes[0].tolist() if prepared.look_alike_boxes else []
-        target_score = None
-        if target_px is not None:
-            fused, fine = self._fused_less_look_alikes(maps, prepared)
-            target_score = best_score_near([scores[0] for scores in fused], prepared.sizes, fine, prepared.enlarge,
-                                           target_px)
+        fused, fine = self._fused_less_look_alikes(maps, prepared)
+        fused = [scores[0] for scores in fused]
+        first_grid_score, target_score = (None if point is None else best_score_near(
+            fused, prepared.sizes, fine, prepared.enlarge, point) for point in ((x, y), target_px))
         return MatchExplanation(tuple(match.tolist()), scale, names, part_scores, boxes, look_alike_scores,
-                                target_score)
+                                first_grid_score, target_score)
 
     def match_prepared(self, images: torch.Tensor, prepared: PreparedTemplates) -> torch.Tensor:
         return self.match_with_scale(images, prepared)[:, :3]
