@@ -16,9 +16,10 @@ if TYPE_CHECKING:
     from pipeline.perception.goal_registration import RegistrationCurve
 
 
-def _saved(fig, path: Path, dpi: int = 110) -> Path:
-    """Lay out ``fig``, write it to ``path`` (folders made) and close it."""
-    fig.tight_layout()
+def _saved(fig, path: Path, dpi: int = 110, top_in: float = 0.0) -> Path:
+    """Lay out ``fig`` (``top_in`` inches kept free at the top, for a suptitle), write it to ``path``
+    (folders made) and close it."""
+    fig.tight_layout(rect=(0, 0, 1, 1 - top_in / fig.get_figheight()))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi)
@@ -148,7 +149,7 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
         ax.set_yticks([])
     if title:
         fig.suptitle(title, fontsize=8)
-    return _saved(fig, path, dpi=90)
+    return _saved(fig, path, dpi=90, top_in=0.25 if title else 0.0)
 
 
 def pick_frames(num_frames: int, count: int = 6, include: Sequence[int] = ()) -> list[int]:
