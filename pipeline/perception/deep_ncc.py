@@ -87,8 +87,9 @@ class DeepNCCMatcher(TemplateMatcher):
     def explain(self, image, prepared: TemplateFeatures,
                 target_px: tuple[float, float] | None = None) -> MatchExplanation:
         """Why ``image`` ((1, H, W, 3) uint8) matched where it did against one prepared template: the match, the
-        layer's NCC at its cell, the best score near it and, given the true target's centre ``target_px`` (x, y px),
-        near that (``MatchExplanation``; sigma is the winning template scale, no parts, no look-alikes)."""
+        layer's NCC at its cell, and the best score near the match and, given the true target's centre
+        ``target_px`` (x, y px), near the target (``MatchExplanation``; sigma is the winning template scale, no
+        parts, no look-alikes)."""
         images, prepared = self.checked_inputs(image, prepared)
         if len(images) != 1 or prepared.features[0].shape[0] != 1:
             raise ValueError(f"explain takes one image and one template, got {len(images)} and "
@@ -100,8 +101,8 @@ class DeepNCCMatcher(TemplateMatcher):
         (h, w), cells = prepared.sizes[scale], maps[scale].shape
         row = min(max(0, round((y - h / 2) / stride)), cells[0] - 1)
         col = min(max(0, round((x - w / 2) / stride)), cells[1] - 1)
-        first_grid_score, target_score = (None if point is None else best_score_near(maps, prepared.sizes, stride, 1.0,
-                                                                                     point) for point in ((x, y), target_px))
+        first_grid_score = best_score_near(maps, prepared.sizes, stride, 1.0, (x, y))
+        target_score = None if target_px is None else best_score_near(maps, prepared.sizes, stride, 1.0, target_px)
         return MatchExplanation((x, y, score, self.scales[scale]), scale, ("whole",),
                                 {self.extractor.name: [float(maps[scale][row, col])]}, [], [], first_grid_score,
                                 target_score)

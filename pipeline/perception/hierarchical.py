@@ -503,9 +503,9 @@ class HierarchicalNCCMatcher(TemplateMatcher):
     def explain(self, image, prepared: PreparedTemplates,
                 target_px: tuple[float, float] | None = None) -> MatchExplanation:
         """Why ``image`` ((1, H, W, 3) uint8) matched where it did against one prepared template: the match,
-        each part's NCC per tap, each look-alike's fused NCC at its place, the best first-grid score near it
-        and, given the true target's centre ``target_px`` (x, y px), near that (``MatchExplanation``). Costs about
-        three matches: for pictures and debugging, not the servo loop."""
+        each part's NCC per tap, each look-alike's fused NCC at its place, and the best first-grid score near
+        the match and, given the true target's centre ``target_px`` (x, y px), near the target
+        (``MatchExplanation``). Costs about three matches: for pictures and debugging, not the servo loop."""
         images, prepared = self.checked_inputs(image, prepared)
         if len(images) != 1 or prepared.count != 1:
             raise ValueError(f"explain takes one image and one template, got {len(images)} and {prepared.count}")
@@ -531,8 +531,9 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         boxes = prepared.look_alike_boxes[0].tolist() if prepared.look_alike_boxes else []
         fused, fine = self._fused_less_look_alikes(maps, prepared)
         fused = [scores[0] for scores in fused]
-        first_grid_score, target_score = (None if point is None else best_score_near(
-            fused, prepared.sizes, fine, prepared.enlarge, point) for point in ((x, y), target_px))
+        first_grid_score = best_score_near(fused, prepared.sizes, fine, prepared.enlarge, (x, y))
+        target_score = None if target_px is None else best_score_near(fused, prepared.sizes, fine, prepared.enlarge,
+                                                                      target_px)
         return MatchExplanation(tuple(match.tolist()), scale, names, part_scores, boxes, look_alike_scores,
                                 first_grid_score, target_score)
 
