@@ -72,16 +72,20 @@ class DeepNCCMatcher(TemplateMatcher):
         return [ncc_map(image_features, template if template.shape[0] == batch else template.expand(batch, -1, -1, -1))
                 for template in prepared.features]
 
+    def _peaks(self, maps: list[torch.Tensor], prepared: TemplateFeatures) -> torch.Tensor:
+        """``ncc_maps``' maps -> (B, scales, 3) each scale's refined peak: x, y px of the template's centre, score."""
+        stride = self.extractor.stride
+        peaks = []
+        for scores, (h, w) in zip(maps, prepared.sizes):
+            row, col, peak = refined_peak(scores)
+            peaks.append(torch.stack([col * stride + w / 2, row * stride + h / 2, peak], -1))
+        return torch.stack(peaks, 1)
+
     @torch.inference_mode()
     def match_prepared(self, images: torch.Tensor, prepared: TemplateFeatures) -> torch.Tensor:
-        stride = self.extractor.stride
-        candidates = []
-        for scores, (h, w) in zip(self.ncc_maps(images, prepared), prepared.sizes):
-            row, col, peak = refined_peak(scores)
-            candidates.append(torch.stack([col * stride + w / 2, row * stride + h / 2, peak], -1))
-        candidates = torch.stack(candidates, 1)  # (B, scales, 3)
-        best = candidates[..., 2].argmax(1)
-        return candidates[torch.arange(len(best), device=best.device), best].float()
+        peaks = self._peaks(self.ncc_maps(images, prepared), prepared)
+        best = peaks[..., 2].argmax(1)
+        return peaks[torch.arange(len(best), device=best.device), best].float()
 
     @torch.inference_mode()
     def explain(self, image, prepared: TemplateFeatures,
@@ -94,10 +98,12 @@ class DeepNCCMatcher(TemplateMatcher):
         if len(images) != 1 or prepared.features[0].shape[0] != 1:
             raise ValueError(f"explain takes one image and one template, got {len(images)} and "
                              f"{prepared.features[0].shape[0]}")
-        maps = [scores[0] for scores in self.ncc_maps(images, prepared)]
-        x, y, score = self.match_prepared(images, prepared)[0].tolist()
+        maps = self.ncc_maps(images, prepared)
+        peaks = self._peaks(maps, prepared)[0]  # (scales, 3), as match_prepared picks from
+        scale = int(peaks[:, 2].argmax())
+        x, y, score = peaks[scale].float().tolist()
+        maps = [scores[0] for scores in maps]
         stride = self.extractor.stride
-        scale = max(range(len(maps)), key=lambda k: float(refined_peak(maps[k][None])[2]))  # as match_prepared
         (h, w), cells = prepared.sizes[scale], maps[scale].shape
         row = min(max(0, round((y - h / 2) / stride)), cells[0] - 1)
         col = min(max(0, round((x - w / 2) / stride)), cells[1] - 1)
