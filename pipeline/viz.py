@@ -139,7 +139,8 @@ def save_match_explanations(path: Path, rows: Sequence[dict], title: str = "") -
                          for tap, part in best.items())
         target = explanation.target_score
         target = "" if target is None else f", target {target:.2f}" if np.isfinite(target) else ", target off the grid"
-        image_ax.set_title(f"{row.get('label', '')}\nmatch {score:.2f} (sigma {sigma:.2f}); first grid: here "
+        grid = {None: "first grid", True: "escalated grid", False: "whole-template grid"}[explanation.escalated]
+        image_ax.set_title(f"{row.get('label', '')}\nmatch {score:.2f} (sigma {sigma:.2f}); {grid}: here "
                            f"{explanation.first_grid_score:.2f}{target}\n"
                            f"NCC per tap: {taps}", fontsize=7)
         image_ax.set_xlim(0, image.shape[1])

@@ -13,7 +13,7 @@ from torch import nn
 from pipeline.perception import MATCHER_NAMES, DeepNCCMatcher, HierarchicalNCCMatcher, make_matcher
 from pipeline.perception.backbones import (BACKBONES, FeatureExtractor, MultiTapExtractor, choose_layer,
                                            layer_geometries, tap_geometry)
-from pipeline.perception.hierarchical import LookAlikes, Verification
+from pipeline.perception.hierarchical import PART_NAMES, LookAlikes, Verification
 from pipeline.perception.ncc import FeatureMapNCC, TemplateSpectra, ncc_map
 from pipeline.perception.weights import (MOBILENET_V2_FILE, MissingWeightsError, checkpoint_path, has_expected_hash,
                                          seed_mobilenet_v2)
@@ -553,6 +553,43 @@ def test_benchmark_misses_are_sorted_by_the_target_s_score_against_the_match_s(h
     assert miss_causes(hncc, frames, hit)["target_off_grid"] == 1 and miss_causes(hncc, frames, hit)["near_tie"] == 0
 
 
+def test_cascade_keeps_the_whole_template_s_clear_match_and_escalates_a_near_tie(hncc, halves):
+    """Where the whole template's runner-up place scores at most ``cascade`` of its best, the cascade's match
+    is hncc's unverified one, bit for bit; where a half-hidden target and a blurred look-alike tie, the frame
+    goes on to the halves (no picture here, so no look-alikes) and finds the target. A batch mixing both
+    decides each image as alone; explanations say which pass decided."""
+    from pipeline.perception import matcher_settings
+
+    cascade = make_matcher("hncc_mobilenet_v2_halves_lookalikes_cascade")
+    assert cascade.cascade == 0.7 and matcher_settings(cascade.name)["hncc_cascade"] == "0.7"
+    assert "hncc_cascade" not in matcher_settings("hncc_mobilenet_v2_halves_lookalikes")
+    unverified = HierarchicalNCCMatcher(hncc.extractor, hncc.weights, hncc.centrings, verification=None)
+    clear = textured_scene(4)
+    clear_template = clear[101:133, 150:182].copy()
+    hidden, hidden_template = half_hidden_scene(2, "left")
+    images = torch.from_numpy(np.stack([clear, hidden]))
+    templates = torch.from_numpy(np.stack([clear_template, hidden_template]))
+    stood = cascade.match_with_scale(images[:1], cascade.prepare(templates[:1]))
+    torch.testing.assert_close(stood, unverified.match_with_scale(images[:1], unverified.prepare(templates[:1])),
+                               atol=0, rtol=0)
+    escalated = cascade.match_with_scale(images[1:], cascade.prepare(templates[1:]))
+    torch.testing.assert_close(escalated, halves.match_with_scale(images[1:], halves.prepare(templates[1:])),
+                               atol=0, rtol=0)
+    assert np.hypot(float(escalated[0, 0]) - 59, float(escalated[0, 1]) - 57) < 3
+    x, y, _ = hncc.match(hidden, hidden_template)  # the whole template alone takes the look-alike
+    assert np.hypot(x - 166, y - 186) < 4
+    both = cascade.match_with_scale(images, cascade.prepare(templates))
+    torch.testing.assert_close(both, torch.cat([stood, escalated]), atol=1e-4, rtol=0)
+    explanations = [cascade.explain(images[i:i + 1], cascade.prepare(templates[i:i + 1])) for i in range(2)]
+    assert [e.escalated for e in explanations] == [False, True]
+    assert explanations[0].part_names == ("whole",) and explanations[1].part_names == PART_NAMES["halves"]
+    assert hncc.explain(images[:1], hncc.prepare(templates[:1])).escalated is None
+    with pytest.raises(ValueError, match="escalates to the template's halves or its look-alikes"):
+        HierarchicalNCCMatcher(cascade=0.7)
+    with pytest.raises(ValueError, match="ratio in"):
+        HierarchicalNCCMatcher(parts="halves", cascade=1.5)
+
+
 def test_hncc_refuses_bad_settings():
     with pytest.raises(ValueError, match="one non-negative weight per tap"):
         HierarchicalNCCMatcher(MultiTapExtractor(torchvision.models.mobilenet_v2().features, ("0",), (0,) * 3,
@@ -641,8 +678,10 @@ def test_unknown_matcher_name_lists_the_choices():
     assert set(MATCHER_NAMES) == {"sift", "orb", "pixel_ncc", "cnn_mobilenet_v2", "cnn_vgg16", "cnn_mobilenet_v2_verified",
                                   "hncc_mobilenet_v2", "hncc_vgg16", "hncc_mobilenet_v2_halves", "hncc_vgg16_halves",
                                   "hncc_mobilenet_v2_lookalikes", "hncc_vgg16_lookalikes",
-                                  "hncc_mobilenet_v2_halves_lookalikes", "hncc_vgg16_halves_lookalikes"}
-    for name in ("hncc_resnet_halves", "hncc_mobilenet_v2_lookalikes_halves", "hncc_mobilenet_v2_lookalikes_lookalikes"):
+                                  "hncc_mobilenet_v2_halves_lookalikes", "hncc_vgg16_halves_lookalikes",
+                                  "hncc_mobilenet_v2_halves_lookalikes_cascade", "hncc_vgg16_halves_lookalikes_cascade"}
+    for name in ("hncc_resnet_halves", "hncc_mobilenet_v2_lookalikes_halves", "hncc_mobilenet_v2_lookalikes_lookalikes",
+                 "hncc_mobilenet_v2_lookalikes_cascade", "hncc_mobilenet_v2_cascade_halves_lookalikes"):
         with pytest.raises(ValueError, match=f"unknown matcher '{name}'"):
             make_matcher(name)
     matcher = make_matcher("hncc_mobilenet_v2_halves_lookalikes")

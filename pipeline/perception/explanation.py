@@ -34,7 +34,9 @@ class MatchExplanation:
     score; target_score: that best score near the true target's centre, when it was given (None: not
     given; -inf: no template fits there, at the image border). Below first_grid_score, the first grid
     preferred the match's place to the target's; above it, the verification moved the match off a target
-    the first grid preferred."""
+    the first grid preferred; escalated: with a cascade (``HierarchicalNCCMatcher``'s ``cascade``), whether
+    the frame went past the whole template's first pass (False: that pass's match stood, and the scores
+    above are the whole template's); None: no cascade."""
     match: tuple[float, float, float, float]
     scale: int
     part_names: tuple[str, ...]
@@ -43,6 +45,7 @@ class MatchExplanation:
     look_alike_scores: list[float]
     first_grid_score: float
     target_score: float | None = None
+    escalated: bool | None = None
 
     def best_parts(self) -> dict[str, str]:
         """Per layer, the name of the part that scored the match's place."""

@@ -35,6 +35,10 @@ with fourth-block layers): NCC (Eq. 1) is computed on several depths of one back
   own box) are cut out and prepared like the template; a place then scores its fused NCC less a
   fraction of the best look-alike's fused NCC there, so a place that one of them explains better
   than the template loses to the target.
+- **Cascade** (``cascade``). The whole template's fused first pass (no parts, no look-alikes, no
+  verification) runs first on the same feature maps; where its runner-up place scores at most
+  ``cascade`` times its best, its match stands, and only the other frames pay for the parts, the
+  look-alikes and the verification (docs/design.md, "Cascade").
 - **Small templates.** A tap is used only if the smallest scaled template spans at least
   ``MIN_TEMPLATE_CELLS`` of its cells on its shorter side (otherwise its NCC compares a cell or
   two); if no tap qualifies the finest one is used. A template whose shorter side is below
@@ -162,6 +166,13 @@ with 4 look-alikes at weight 0.5 (0.3 and 0.75: 98.0 %; 8 at 0.5: 98.0 % at 1.6x
 (whole): 90.0 and 95.7 % (docs/design.md, "Look-alikes explained away")."""
 
 
+CASCADE = 0.7
+"""The ``_cascade`` matchers' ambiguity (``HierarchicalNCCMatcher``'s ``cascade``). About 60 % of realistic
+frames stand on the whole template's pass; against halves + look-alikes it lost 0, 1 and 2 frames of
+three sets of 300, 500 and 300 (97.7, 97.4, 97.3 %), where the verification's 0.8 lost 0, 6 and 6
+(docs/design.md, "Cascade")."""
+
+
 DEFAULT_SCALES = tuple(round(2 ** (k / 4), 4) for k in range(-2, 3))
 """0.71, 0.84, 1, 1.19, 1.41: the realistic scenes' 0.7-1.4x in steps of 2^(1/4)."""
 
@@ -198,6 +209,8 @@ class PreparedTemplates:
     """Per template, its look-alikes prepared alike (``LookAlikes``; None: none found; empty: no context)."""
     look_alike_boxes: list[torch.Tensor] = field(default_factory=list, repr=False)
     """Per template, (n, 4) float x, y, w, h of its look-alikes in its context picture, px (empty: no context)."""
+    quick: "PreparedTemplates | None" = field(default=None, repr=False)
+    """The templates prepared whole, for the cascade's first pass (None: no cascade)."""
 
 
 class HierarchicalNCCMatcher(TemplateMatcher):
@@ -207,7 +220,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
     def __init__(self, backbone: str | MultiTapExtractor = "mobilenet_v2", weights: tuple[float, ...] | None = None,
                  centrings: tuple[str, ...] | None = None, scales: tuple[float, ...] = DEFAULT_SCALES,
                  min_template_side: int = 32, verification: Verification | None | str = "parts",
-                 parts: str = "whole", look_alikes: LookAlikes | None = None,
+                 parts: str = "whole", look_alikes: LookAlikes | None = None, cascade: float | None = None,
                  device: str | torch.device = "cpu", download: bool = False, name: str | None = None):
         """backbone: a key of HIERARCHIES (its taps, weights, centrings) or a ready MultiTapExtractor;
         weights: fusion weight per tap (default: the hierarchy's, or equal); centrings: per tap,
@@ -215,8 +228,10 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         template resize factors; min_template_side: px below which templates and images are enlarged;
         verification: how ambiguous peaks are verified (None: never; ``"parts"``: the default of
         ``parts``, ``PART_VERIFICATIONS``); parts: what each tap correlates (``PARTS``); look_alikes:
-        how ``prepare_in_context`` explains away look-alikes (None: it is ``prepare``); name: the
-        matcher's name (default ``hncc_<backbone>``)."""
+        how ``prepare_in_context`` explains away look-alikes (None: it is ``prepare``); cascade: the
+        ambiguity (runner-up / best place score of the whole template's first pass) up to which that pass's
+        match stands (module docstring; None: every frame gets the parts and look-alikes; needs halves or
+        look-alikes to escalate to); name: the matcher's name (default ``hncc_<backbone>``)."""
         if isinstance(backbone, str):
             if backbone not in HIERARCHIES:
                 raise ValueError(f"no tap hierarchy for {backbone!r}; choose from {sorted(HIERARCHIES)}")
@@ -251,6 +266,11 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         if look_alikes is not None and look_alikes.parts not in PARTS:
             raise ValueError(f"look_alikes' parts must be one of {PARTS}, got {look_alikes.parts!r}")
         self.look_alikes = look_alikes
+        if cascade is not None and not 0 < cascade < 1:
+            raise ValueError(f"cascade is a runner-up / best score ratio in (0, 1), got {cascade}")
+        if cascade is not None and parts == "whole" and look_alikes is None:
+            raise ValueError("a cascade escalates to the template's halves or its look-alikes; this matcher has neither")
+        self.cascade = cascade
         self.name = name or f"hncc_{backbone.name.split('{')[0]}"
 
     @torch.inference_mode()
@@ -259,6 +279,8 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         templates = templates.to(self.device)
         enlarge = max(1.0, self.min_template_side / min(templates.shape[1:3]))
         prepared = self._prepared_at(templates, enlarge, self.centrings)
+        if self.cascade is not None:
+            prepared.quick = self._prepared_at(templates, enlarge, self.centrings, "whole")
         if self.verification is not None:
             centrings = (self.verification.centring,) * len(self.centrings)
             prepared.verifiers = [self._prepared_at(template[None], enlarge * self.verification.enlarge, centrings)
@@ -395,18 +417,44 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         """``match_with_scale``'s (B, 4), and per image up to ``count`` distinct places of the same first
         grid, best first: (K, 3) x, y in px and the fused score (local maxima of every scale, at least
         ``Verification.separation_px`` apart; none for ``count`` 0). For a caller with other evidence of
-        where the target is (``ServoStateWrapper``'s relocalisation); one pass serves both."""
+        where the target is (``ServoStateWrapper``'s relocalisation); one pass serves both. With a cascade,
+        each image's match and places come from the pass that decided it (``_stages``)."""
         images, prepared = self.checked_inputs(images, templates)
-        fused, stride = self.fused_maps(images, prepared)
-        matches = self._best_of_scales(self._peaks(fused, stride, prepared))
-        if self.verification is not None:
-            for b, places in enumerate(self._ambiguous_places(fused, stride, prepared)):
-                if places is not None:  # one prepared template may serve every image
-                    matches[b] = self._verified(images[b], places, prepared.verifiers[b if prepared.count > 1 else 0])
+        matches = torch.empty(len(images), 4, device=self.device)
+        places: list[torch.Tensor | None] = [None] * len(images)
         separation = (self.verification or Verification()).separation_px
-        places = [torch.tensor(kept, device=images.device)
-                  for kept in self._places(fused, stride, prepared, count, separation)] if count else []
-        return matches.float().to(images.device), places
+        for fused, stride, stage, decides in self._stages(self._feature_maps(images, prepared), prepared):
+            stage_matches = self._best_of_scales(self._peaks(fused, stride, stage))
+            if stage is prepared and self.verification is not None:
+                for b, ambiguous in enumerate(self._ambiguous_places(fused, stride, prepared)):
+                    if ambiguous is not None and decides[b]:  # one prepared template may serve every image
+                        stage_matches[b] = self._verified(images[b], ambiguous,
+                                                          prepared.verifiers[b if prepared.count > 1 else 0])
+            matches[decides] = stage_matches[decides].float()
+            if count:
+                for b, kept in enumerate(self._places(fused, stride, stage, count, separation)):
+                    if decides[b]:
+                        places[b] = torch.tensor(kept, device=images.device)
+        return matches.to(images.device), places if count else []
+
+    def _stages(self, maps: dict[int, FeatureMapNCC],
+                prepared: PreparedTemplates) -> list[tuple[list[torch.Tensor], int, PreparedTemplates, torch.Tensor]]:
+        """The passes that decide the images' matches: (fused maps, stride, the templates as that pass
+        prepared them, (B,) bool the images it decides). Without a cascade one pass, ``fused_maps``; with
+        one, the whole template's, deciding the images where its runner-up place (the best at least
+        ``Verification.separation_px`` from the best, among each scale's 4 best local maxima) scores at most
+        ``cascade`` times its positive best, then, if any image is left, ``fused_maps`` for the others."""
+        stages, stands = [], torch.zeros(next(iter(maps.values())).count, dtype=torch.bool, device=self.device)
+        if prepared.quick is not None:
+            quick, stride = self._fused_less_look_alikes(maps, prepared.quick)
+            separation = (self.verification or Verification()).separation_px
+            stands = torch.tensor([kept[0][2] > 0 and (len(kept) < 2 or kept[1][2] <= self.cascade * kept[0][2])
+                                   for kept in self._places(quick, stride, prepared.quick, 2, separation)],
+                                  device=self.device)
+            stages.append((quick, stride, prepared.quick, stands))
+        if not stands.all():
+            stages.append((*self._fused_less_look_alikes(maps, prepared), prepared, ~stands))
+        return stages
 
     @one_thread()
     def _peaks(self, fused: list[torch.Tensor], stride: int, prepared: PreparedTemplates) -> torch.Tensor:
@@ -505,7 +553,9 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         """Why ``image`` ((1, H, W, 3) uint8) matched where it did against one prepared template: the match,
         each part's NCC per tap, each look-alike's fused NCC at its place, and the best first-grid score near
         the match and, given the true target's centre ``target_px`` (x, y px), near the target
-        (``MatchExplanation``). Costs about three matches: for pictures and debugging, not the servo loop."""
+        (``MatchExplanation``), all from the pass that decided the match (with a cascade: the whole
+        template's where its match stood). Costs about three matches: for pictures and debugging, not the
+        servo loop."""
         images, prepared = self.checked_inputs(image, prepared)
         if len(images) != 1 or prepared.count != 1:
             raise ValueError(f"explain takes one image and one template, got {len(images)} and {prepared.count}")
@@ -514,28 +564,29 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         scale = min(range(len(self.scales)), key=lambda i: abs(math.log(self.scales[i] / sigma)))
         size = prepared.sizes[scale]
         maps = self._feature_maps(images, prepared)
+        fused, fine, stage, _ = next(stage for stage in self._stages(maps, prepared) if stage[3][0])
         part_scores = {}
-        for k, spectra, cells, offsets in zip(prepared.taps, prepared.spectra, prepared.cells, prepared.offsets):
+        for k, spectra, cells, offsets in zip(stage.taps, stage.spectra, stage.cells, stage.offsets):
             scores = maps[k].scores(spectra)  # scale-major, each scale's parts in turn
             first = sum(len(scale_offsets) for scale_offsets in offsets[:scale])
             valid = tuple(n - c + 1 for n, c in zip(maps[k].size, cells[scale]))
-            row, col = _place_cell(x, y, self.extractor.taps[k].stride, size, prepared.enlarge, valid)
+            row, col = _place_cell(x, y, self.extractor.taps[k].stride, size, stage.enlarge, valid)
             part_scores[self.extractor.taps[k].module] = [float(scores[first + j][0, row + di, col + dj])
                                                           for j, (di, dj) in enumerate(offsets[scale])]
-        names = PART_NAMES[self.parts] if len(prepared.offsets[0][scale]) > 1 else PART_NAMES["whole"]
+        names = PART_NAMES[self.parts] if len(stage.offsets[0][scale]) > 1 else PART_NAMES["whole"]
         look_alike_scores = []
-        if prepared.look_alikes and prepared.look_alikes[0] is not None:
-            theirs, fine = self._fused(maps, prepared.look_alikes[0], all_pairs=True)
-            row, col = _place_cell(x, y, fine, size, prepared.enlarge, tuple(theirs[scale].shape[-2:]))
+        if stage.look_alikes and stage.look_alikes[0] is not None:
+            theirs, _ = self._fused(maps, stage.look_alikes[0], all_pairs=True)
+            row, col = _place_cell(x, y, fine, size, stage.enlarge, tuple(theirs[scale].shape[-2:]))
             look_alike_scores = theirs[scale][:, row, col].tolist()
-        boxes = prepared.look_alike_boxes[0].tolist() if prepared.look_alike_boxes else []
-        fused, fine = self._fused_less_look_alikes(maps, prepared)
+        boxes = stage.look_alike_boxes[0].tolist() if stage.look_alike_boxes else []
         fused = [scores[0] for scores in fused]
-        first_grid_score = best_score_near(fused, prepared.sizes, fine, prepared.enlarge, (x, y))
-        target_score = None if target_px is None else best_score_near(fused, prepared.sizes, fine, prepared.enlarge,
+        first_grid_score = best_score_near(fused, stage.sizes, fine, stage.enlarge, (x, y))
+        target_score = None if target_px is None else best_score_near(fused, stage.sizes, fine, stage.enlarge,
                                                                       target_px)
+        escalated = None if prepared.quick is None else stage is prepared
         return MatchExplanation(tuple(match.tolist()), scale, names, part_scores, boxes, look_alike_scores,
-                                first_grid_score, target_score)
+                                first_grid_score, target_score, escalated)
 
     def match_prepared(self, images: torch.Tensor, prepared: PreparedTemplates) -> torch.Tensor:
         return self.match_with_scale(images, prepared)[:, :3]
