@@ -582,6 +582,8 @@ def test_cascade_keeps_the_whole_template_s_clear_match_and_escalates_a_near_tie
     torch.testing.assert_close(both, torch.cat([stood, escalated]), atol=1e-4, rtol=0)
     explanations = [cascade.explain(images[i:i + 1], cascade.prepare(templates[i:i + 1])) for i in range(2)]
     assert [e.escalated for e in explanations] == [False, True]
+    assert cascade.stands(images, cascade.prepare(templates)).tolist() == [True, False]
+    assert hncc.stands(images, hncc.prepare(templates)).tolist() == [False, False]
     assert explanations[0].part_names == ("whole",) and explanations[1].part_names == PART_NAMES["halves"]
     assert hncc.explain(images[:1], hncc.prepare(templates[:1])).escalated is None
     with pytest.raises(ValueError, match="escalates to the template's halves or its look-alikes"):

@@ -6,6 +6,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from pipeline.perception.benchmark import MISS_CAUSES, Frames, hits_of, subsets, target_component, zoom_frames
 from pipeline.stats import wilson_interval
@@ -166,7 +167,13 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     matcher = make_matcher("hncc_mobilenet_v2_halves_lookalikes")
     with pytest.raises(ValueError, match="delete the frames file and run again"):
         run_method(matcher, Frames.load(tmp_path / "old.npz"))
-    assert run_method(matcher, frames)["predictions"].shape == (2, 3)
+    result = run_method(matcher, frames)
+    assert result["predictions"].shape == (2, 3) and result["stood"] is None
+    cascade = make_matcher("hncc_mobilenet_v2_halves_lookalikes_cascade")
+    stood = run_method(cascade, frames)["stood"]
+    explained = [cascade.explain(torch.from_numpy(frames.images[i])[None], frames.prepared_templates(cascade, slice(i, i + 1)))
+                 for i in range(2)]
+    assert stood.dtype == bool and stood.tolist() == [e.escalated is False for e in explained]
     script = Path(__file__).resolve().parents[1] / "scripts" / "benchmark_matching.py"
     done = subprocess.run([sys.executable, str(script), "--variant", "realistic", "--scenes", "2", "--frames",
                            str(tmp_path / "old.npz"), "--methods", "pixel_ncc", "hncc_mobilenet_v2_lookalikes",
@@ -176,7 +183,7 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     assert not (tmp_path / "out" / "results.json").exists()
     subprocess.run([sys.executable, str(script), "--variant", "realistic", "--scenes", "2", "--frames",
                     str(tmp_path / "new.npz"), "--methods", "pixel_ncc", "cnn_mobilenet_v2", "hncc_mobilenet_v2_lookalikes",
-                    "--examples", "2", "--threads", "1", "--out", str(tmp_path / "out")], capture_output=True, text=True,
+                    cascade.name, "--examples", "2", "--threads", "1", "--out", str(tmp_path / "out")], capture_output=True, text=True,
                    check=True)
     written = {path.name for path in (tmp_path / "out").iterdir()}
     assert {"results.json", "examples.png", "explained_hncc_mobilenet_v2_lookalikes.png",
@@ -187,6 +194,12 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     for name in ("cnn_mobilenet_v2", "hncc_mobilenet_v2_lookalikes"):  # every miss has its one cause
         causes = methods[name]["miss_causes"]
         assert sum(causes[c] for c in MISS_CAUSES) == round(2 * (1 - methods[name]["match_rate"]))
+    assert "stood_share" not in methods["hncc_mobilenet_v2_lookalikes"]
+    split = methods[cascade.name]
+    assert split["stood"]["n"] == int(stood.sum()) and split["stood"]["n"] + split["escalated"]["n"] == 2
+    assert split["stood_share"] == stood.mean()
+    assert f"{cascade.name}: the whole template's pass decided {int(stood.sum())} frames" in \
+        (tmp_path / "out" / "table.md").read_text()
 
 
 def test_a_scale_searching_verified_hncc_is_announced_as_slow_before_real_pairs():

@@ -157,9 +157,11 @@ def zoom_frames(frames: Frames, low: float, high: float, seed: int = 0) -> tuple
 
 
 def run_method(matcher: TemplateMatcher, frames: Frames) -> dict:
-    """Predictions (N, 3), per-frame time (s) and, for matchers that estimate it, the scale (N,) of
-    one matcher, one frame at a time."""
-    predictions, seconds = [], []
+    """Predictions (N, 3), per-frame time (s), for matchers that estimate it the scale (N,) and, for a
+    cascade (``HierarchicalNCCMatcher.stands``), whether the whole template's pass decided (N,) bool, of
+    one matcher, one frame at a time (the gate's pass is run again after the timed match)."""
+    predictions, seconds, stood = [], [], []
+    cascade = getattr(matcher, "cascade", None) is not None
     match = matcher.match_with_scale if matcher.estimates_scale else matcher.match_batch
     for index, image in enumerate(tqdm(frames.images, desc=matcher.name, unit="match", leave=False)):
         prepared = frames.prepared_templates(matcher, slice(index, index + 1))
@@ -168,9 +170,12 @@ def run_method(matcher: TemplateMatcher, frames: Frames) -> dict:
         start = time.perf_counter()
         predictions.append(match(image, prepared)[0].numpy())
         seconds.append(time.perf_counter() - start)
+        if cascade:
+            stood.append(bool(matcher.stands(image, prepared)[0]))
     predictions = np.stack(predictions)
     return dict(predictions=predictions[:, :3], seconds=np.array(seconds),
-                scales=predictions[:, 3] if matcher.estimates_scale else None)
+                scales=predictions[:, 3] if matcher.estimates_scale else None,
+                stood=np.array(stood) if cascade else None)
 
 
 def batched_ms_per_image(matcher: DeepNCCMatcher, frames: Frames, batch: int = THROUGHPUT_BATCH) -> float:
@@ -219,8 +224,10 @@ def subsets(frames: Frames, zoom: np.ndarray | None = None) -> dict[str, np.ndar
 
 
 def summarise(result: dict, frames: Frames, zoom: np.ndarray | None = None) -> dict:
-    """Match rate (+ Wilson 95 %), pixel error to the centroid, timing, the subset breakdown and, for
-    zoomed frames and a scale-estimating matcher, the median |log(estimated scale / zoom)| on hits."""
+    """Match rate (+ Wilson 95 %), pixel error to the centroid, timing, the subset breakdown, for
+    zoomed frames and a scale-estimating matcher the median |log(estimated scale / zoom)| on hits and, for a
+    cascade, the share of frames whose whole-template match stood and the match rate and median ms of
+    those (``stood``) and of the escalated ones."""
     hits = hits_of(result["predictions"], frames)
     error = np.linalg.norm(result["predictions"][:, :2] - frames.centroids, axis=1)
     found = np.isfinite(error)
@@ -232,8 +239,14 @@ def summarise(result: dict, frames: Frames, zoom: np.ndarray | None = None) -> d
     scale_error = {}
     if result.get("scales") is not None and zoom is not None and hits.any():
         scale_error["log_scale_error_median_hits"] = float(np.median(np.abs(np.log(result["scales"] / zoom))[hits]))
+    cascade = {}
+    if result.get("stood") is not None:
+        cascade["stood_share"] = float(result["stood"].mean())
+        for name, part in (("stood", result["stood"]), ("escalated", ~result["stood"])):
+            cascade[name] = dict(n=int(part.sum()), match_rate=float(hits[part].mean()) if part.any() else None,
+                                 ms_per_match=float(np.median(ms[part])) if part.any() else None)
     return dict(
-        **scale_error, match_rate=float(hits.mean()), wilson95=wilson_interval(int(hits.sum()), len(hits)),
+        **scale_error, **cascade, match_rate=float(hits.mean()), wilson95=wilson_interval(int(hits.sum()), len(hits)),
         lost_rate=float(1 - found.mean()),
         px_error_median=float(np.median(error[found])) if found.any() else None,
         px_error_p95=float(np.percentile(error[found], 95)) if found.any() else None,
@@ -307,7 +320,18 @@ def markdown_table(summaries: dict[str, dict]) -> str:
         n = next(iter(summaries.values()))["breakdown"][subset]["n"]
         rates = " | ".join(f"{100 * s['breakdown'][subset]['match_rate']:.1f}" for s in summaries.values())
         lines.append(f"| {subset} | {n} | {rates} |")
+    for name, s in summaries.items():
+        if "stood_share" in s:
+            stood, escalated = s["stood"], s["escalated"]
+            lines += ["", f"{name}: the whole template's pass decided {stood['n']} frames "
+                          f"({100 * s['stood_share']:.1f} %){_rate_and_ms(stood)}; {escalated['n']} escalated"
+                          f"{_rate_and_ms(escalated)}."]
     return "\n".join(lines) + "\n" + miss_causes_table(summaries)
+
+
+def _rate_and_ms(part: dict) -> str:
+    """", match rate R %, median M ms" of a cascade's stood or escalated frames (``summarise``), "" for none."""
+    return "" if not part["n"] else f", match rate {100 * part['match_rate']:.1f} %, median {part['ms_per_match']:.1f} ms"
 
 
 def example_rows(hits: np.ndarray, n_rows: int) -> np.ndarray:

@@ -446,15 +446,31 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         ``cascade`` times its positive best, then, if any image is left, ``fused_maps`` for the others."""
         stages, stands = [], torch.zeros(next(iter(maps.values())).count, dtype=torch.bool, device=self.device)
         if prepared.quick is not None:
-            quick, stride = self._fused_less_look_alikes(maps, prepared.quick)
-            separation = (self.verification or Verification()).separation_px
-            stands = torch.tensor([kept[0][2] > 0 and (len(kept) < 2 or kept[1][2] <= self.cascade * kept[0][2])
-                                   for kept in self._places(quick, stride, prepared.quick, 2, separation)],
-                                  device=self.device)
+            quick, stride, stands = self._whole_template_pass(maps, prepared)
             stages.append((quick, stride, prepared.quick, stands))
         if not stands.all():
             stages.append((*self._fused_less_look_alikes(maps, prepared), prepared, ~stands))
         return stages
+
+    def _whole_template_pass(self, maps: dict[int, FeatureMapNCC],
+                             prepared: PreparedTemplates) -> tuple[list[torch.Tensor], int, torch.Tensor]:
+        """The cascade's first pass (``_stages``): the whole template's fused maps, their stride and (B,) bool
+        whether each image's match stands on them."""
+        quick, stride = self._fused_less_look_alikes(maps, prepared.quick)
+        separation = (self.verification or Verification()).separation_px
+        stands = torch.tensor([kept[0][2] > 0 and (len(kept) < 2 or kept[1][2] <= self.cascade * kept[0][2])
+                               for kept in self._places(quick, stride, prepared.quick, 2, separation)],
+                              dtype=torch.bool, device=self.device)
+        return quick, stride, stands
+
+    @torch.inference_mode()
+    def stands(self, images, templates) -> torch.Tensor:
+        """(B,) bool: whether the whole template's pass decides each image's match (``cascade``); all False
+        without a cascade. One more first pass of the images: for benchmarks, not the servo loop."""
+        images, prepared = self.checked_inputs(images, templates)
+        if prepared.quick is None:
+            return torch.zeros(len(images), dtype=torch.bool)
+        return self._whole_template_pass(self._feature_maps(images, prepared), prepared)[2].cpu()
 
     @one_thread()
     def _peaks(self, fused: list[torch.Tensor], stride: int, prepared: PreparedTemplates) -> torch.Tensor:
