@@ -9,7 +9,8 @@ Scenes: writes results.json, table.md, examples.png, config.json and, per CNN me
 explained_NAME.png (the look-alikes cut out of each goal picture, the part of the template that scored
 the match and the best score near the target, on misses and hits) into --out; results.json and table.md
 also sort each CNN method's misses by how its first grid scored the target's place against the match's
-(``benchmark.miss_causes``) (see
+(``benchmark.miss_causes``) and, for a cascade (``*_cascade``), count the frames its whole template's pass
+decided and those it escalated, with each part's match rate and median ms (see
 ``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
 {"methods": {NAME: {"match_rate": ..., "ms_per_match": ... (median), "ms_per_match_mean": ...}}, "host": ...}.
 Real pairs (``--pairs``, see ``pipeline.perception.real_pairs``): writes results.json, success.png,

@@ -580,7 +580,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         scale = min(range(len(self.scales)), key=lambda i: abs(math.log(self.scales[i] / sigma)))
         size = prepared.sizes[scale]
         maps = self._feature_maps(images, prepared)
-        fused, fine, stage, _ = next(stage for stage in self._stages(maps, prepared) if stage[3][0])
+        fused, fine, stage, _ = next(passed for passed in self._stages(maps, prepared) if passed[3][0])
         part_scores = {}
         for k, spectra, cells, offsets in zip(stage.taps, stage.spectra, stage.cells, stage.offsets):
             scores = maps[k].scores(spectra)  # scale-major, each scale's parts in turn
