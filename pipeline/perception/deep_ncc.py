@@ -19,7 +19,7 @@ import torch.nn.functional as F
 
 from pipeline.perception.backbones import FeatureExtractor
 from pipeline.perception.base import TemplateMatcher
-from pipeline.perception.explanation import MatchExplanation, best_score_near
+from pipeline.perception.explanation import MatchExplanation, best_score_near, place_cell
 from pipeline.perception.ncc import ncc_map, refined_peak
 
 
@@ -104,9 +104,7 @@ class DeepNCCMatcher(TemplateMatcher):
         x, y, score = peaks[scale].float().tolist()
         maps = [scores[0] for scores in maps]
         stride = self.extractor.stride
-        (h, w), cells = prepared.sizes[scale], maps[scale].shape
-        row = min(max(0, round((y - h / 2) / stride)), cells[0] - 1)
-        col = min(max(0, round((x - w / 2) / stride)), cells[1] - 1)
+        row, col = place_cell(x, y, stride, prepared.sizes[scale], 1.0, tuple(maps[scale].shape))
         first_grid_score = best_score_near(maps, prepared.sizes, stride, 1.0, (x, y))
         target_score = None if target_px is None else best_score_near(maps, prepared.sizes, stride, 1.0, target_px)
         return MatchExplanation((x, y, score, self.scales[scale]), scale, ("whole",),

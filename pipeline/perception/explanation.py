@@ -69,3 +69,12 @@ def best_score_near(maps: list[torch.Tensor], sizes: list[tuple[int, int]], stri
         if near.any():
             best = max(best, float(scores.double()[near].max()))
     return best
+
+
+def place_cell(x: float, y: float, stride: int, size: tuple[int, int], enlarge: float,
+               valid: tuple[int, int]) -> tuple[int, int]:
+    """The (row, col) cell, within ``valid`` (rows, cols), of a (h, w) = ``size`` px template whose centre is
+    at caller's px (x, y), on a grid of ``stride`` px per cell in an image enlarged by ``enlarge`` (the
+    module docstring's geometry, inverted and rounded)."""
+    cell = [round((coordinate * enlarge - side / 2) / stride) for coordinate, side in ((y, size[0]), (x, size[1]))]
+    return tuple(min(max(0, c), n - 1) for c, n in zip(cell, valid))

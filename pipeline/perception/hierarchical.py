@@ -51,13 +51,14 @@ grid (stride s px) has its centre at x = q * s + w / 2, y = p * s + h / 2 in the
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 
 from pipeline.perception.backbones import BACKBONES, MultiTapExtractor
 from pipeline.perception.base import TemplateContext, TemplateMatcher, as_image_batch
-from pipeline.perception.explanation import MatchExplanation, best_score_near
+from pipeline.perception.explanation import MatchExplanation, best_score_near, place_cell
 from pipeline.perception.ncc import CENTRINGS, FeatureMapNCC, TemplateSpectra, refined_peak
 from pipeline.perception.threads import one_thread
 
@@ -211,6 +212,16 @@ class PreparedTemplates:
     """Per template, (n, 4) float x, y, w, h of its look-alikes in its context picture, px (empty: no context)."""
     quick: "PreparedTemplates | None" = field(default=None, repr=False)
     """The templates prepared whole, for the cascade's first pass (None: no cascade)."""
+
+
+class MatchPass(NamedTuple):
+    """One pass that decides some images' matches (``HierarchicalNCCMatcher._stages``): its fused maps
+    (one (B, H', W') per scale) and their stride (px), the templates as the pass prepared them, and (B,)
+    bool the images it decides."""
+    fused: list[torch.Tensor]
+    stride: int
+    prepared: PreparedTemplates
+    decides: torch.Tensor
 
 
 class HierarchicalNCCMatcher(TemplateMatcher):
@@ -422,7 +433,6 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         images, prepared = self.checked_inputs(images, templates)
         matches = torch.empty(len(images), 4, device=self.device)
         places: list[torch.Tensor | None] = [None] * len(images)
-        separation = (self.verification or Verification()).separation_px
         for fused, stride, stage, decides in self._stages(self._feature_maps(images, prepared), prepared):
             stage_matches = self._best_of_scales(self._peaks(fused, stride, stage))
             if stage is prepared and self.verification is not None:
@@ -432,24 +442,27 @@ class HierarchicalNCCMatcher(TemplateMatcher):
                                                           prepared.verifiers[b if prepared.count > 1 else 0])
             matches[decides] = stage_matches[decides].float()
             if count:
-                for b, kept in enumerate(self._places(fused, stride, stage, count, separation)):
+                for b, kept in enumerate(self._places(fused, stride, stage, count, self._separation_px)):
                     if decides[b]:
                         places[b] = torch.tensor(kept, device=images.device)
         return matches.to(images.device), places if count else []
 
-    def _stages(self, maps: dict[int, FeatureMapNCC],
-                prepared: PreparedTemplates) -> list[tuple[list[torch.Tensor], int, PreparedTemplates, torch.Tensor]]:
-        """The passes that decide the images' matches: (fused maps, stride, the templates as that pass
-        prepared them, (B,) bool the images it decides). Without a cascade one pass, ``fused_maps``; with
+    @property
+    def _separation_px(self) -> float:
+        """How far apart (caller's px) distinct places are: the verification's ``separation_px`` or its default."""
+        return (self.verification or Verification()).separation_px
+
+    def _stages(self, maps: dict[int, FeatureMapNCC], prepared: PreparedTemplates) -> list[MatchPass]:
+        """The passes that decide the images' matches (``MatchPass``). Without a cascade one pass, ``fused_maps``; with
         one, the whole template's, deciding the images where its runner-up place (the best at least
         ``Verification.separation_px`` from the best, among each scale's 4 best local maxima) scores at most
         ``cascade`` times its positive best, then, if any image is left, ``fused_maps`` for the others."""
         stages, stands = [], torch.zeros(next(iter(maps.values())).count, dtype=torch.bool, device=self.device)
         if prepared.quick is not None:
             quick, stride, stands = self._whole_template_pass(maps, prepared)
-            stages.append((quick, stride, prepared.quick, stands))
+            stages.append(MatchPass(quick, stride, prepared.quick, stands))
         if not stands.all():
-            stages.append((*self._fused_less_look_alikes(maps, prepared), prepared, ~stands))
+            stages.append(MatchPass(*self._fused_less_look_alikes(maps, prepared), prepared, ~stands))
         return stages
 
     def _whole_template_pass(self, maps: dict[int, FeatureMapNCC],
@@ -457,9 +470,8 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         """The cascade's first pass (``_stages``): the whole template's fused maps, their stride and (B,) bool
         whether each image's match stands on them."""
         quick, stride = self._fused_less_look_alikes(maps, prepared.quick)
-        separation = (self.verification or Verification()).separation_px
         stands = torch.tensor([kept[0][2] > 0 and (len(kept) < 2 or kept[1][2] <= self.cascade * kept[0][2])
-                               for kept in self._places(quick, stride, prepared.quick, 2, separation)],
+                               for kept in self._places(quick, stride, prepared.quick, 2, self._separation_px)],
                               dtype=torch.bool, device=self.device)
         return quick, stride, stands
 
@@ -580,20 +592,20 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         scale = min(range(len(self.scales)), key=lambda i: abs(math.log(self.scales[i] / sigma)))
         size = prepared.sizes[scale]
         maps = self._feature_maps(images, prepared)
-        fused, fine, stage, _ = next(passed for passed in self._stages(maps, prepared) if passed[3][0])
+        fused, fine, stage, _ = next(passed for passed in self._stages(maps, prepared) if passed.decides[0])
         part_scores = {}
         for k, spectra, cells, offsets in zip(stage.taps, stage.spectra, stage.cells, stage.offsets):
             scores = maps[k].scores(spectra)  # scale-major, each scale's parts in turn
             first = sum(len(scale_offsets) for scale_offsets in offsets[:scale])
             valid = tuple(n - c + 1 for n, c in zip(maps[k].size, cells[scale]))
-            row, col = _place_cell(x, y, self.extractor.taps[k].stride, size, stage.enlarge, valid)
+            row, col = place_cell(x, y, self.extractor.taps[k].stride, size, stage.enlarge, valid)
             part_scores[self.extractor.taps[k].module] = [float(scores[first + j][0, row + di, col + dj])
                                                           for j, (di, dj) in enumerate(offsets[scale])]
         names = PART_NAMES[self.parts] if len(stage.offsets[0][scale]) > 1 else PART_NAMES["whole"]
         look_alike_scores = []
         if stage.look_alikes and stage.look_alikes[0] is not None:
             theirs, _ = self._fused(maps, stage.look_alikes[0], all_pairs=True)
-            row, col = _place_cell(x, y, fine, size, stage.enlarge, tuple(theirs[scale].shape[-2:]))
+            row, col = place_cell(x, y, fine, size, stage.enlarge, tuple(theirs[scale].shape[-2:]))
             look_alike_scores = theirs[scale][:, row, col].tolist()
         boxes = stage.look_alike_boxes[0].tolist() if stage.look_alike_boxes else []
         fused = [scores[0] for scores in fused]
@@ -636,14 +648,6 @@ def _centre_px(row: torch.Tensor, col: torch.Tensor, stride: int, size: tuple[in
     """Caller's px (x, y) of the centre of a (h, w) = ``size`` template whose top-left corner lies on
     fine-grid cell (row, col) (stride px per cell) of an image enlarged by ``enlarge``."""
     return (col * stride + size[1] / 2) / enlarge, (row * stride + size[0] / 2) / enlarge
-
-
-def _place_cell(x: float, y: float, stride: int, size: tuple[int, int], enlarge: float,
-                valid: tuple[int, int]) -> tuple[int, int]:
-    """``_centre_px`` inverted: the (row, col) cell, within ``valid`` (rows, cols), of a (h, w) = ``size``
-    template whose centre is at caller's px (x, y)."""
-    cell = [round((coordinate * enlarge - side / 2) / stride) for coordinate, side in ((y, size[0]), (x, size[1]))]
-    return tuple(min(max(0, c), n - 1) for c, n in zip(cell, valid))
 
 
 @one_thread()
