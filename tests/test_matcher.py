@@ -1,6 +1,7 @@
 """Template matchers: NCC against OpenCV, localisation, batching, weights, baselines, errors."""
 
 import copy
+import threading
 import time
 
 import cv2
@@ -14,7 +15,8 @@ from pipeline.perception import MATCHER_NAMES, DeepNCCMatcher, HierarchicalNCCMa
 from pipeline.perception.backbones import (BACKBONES, FeatureExtractor, MultiTapExtractor, choose_layer,
                                            layer_geometries, tap_geometry)
 from pipeline.perception.hierarchical import PART_NAMES, LookAlikes, Verification
-from pipeline.perception.ncc import FeatureMapNCC, TemplateSpectra, ncc_map
+from pipeline.perception.ncc import FeatureMapNCC, TemplateSpectra, ncc_map, refined_peak, stacked_maps
+from pipeline.perception.threads import map_on_threads
 from pipeline.perception.weights import (MOBILENET_V2_FILE, MissingWeightsError, checkpoint_path, has_expected_hash,
                                          seed_mobilenet_v2)
 
@@ -221,12 +223,79 @@ def test_a_subset_of_taps_gives_the_full_pass_maps(cnn):
 
 
 def test_tapped_features_equal_the_truncated_backbone(cnn):
-    """Folding the BatchNorms and reading through a hook change nothing but rounding."""
+    """Folding the BatchNorms and reading through the feature-extraction graph change nothing but rounding."""
     features = torchvision.models.get_model("mobilenet_v2", weights=BACKBONES["mobilenet_v2"].weights).features
     image = torch.from_numpy(textured_scene(18, 64))[None]
     tapped = MultiTapExtractor(features, ("3",), (0.485, 0.456, 0.406), (0.229, 0.224, 0.225))(image)[0]
     truncated = FeatureExtractor.from_torchvision("mobilenet_v2", depth=4)(image)
     torch.testing.assert_close(tapped, truncated, atol=1e-3, rtol=1e-3)
+
+
+def test_peaks_of_stacked_maps_are_each_map_s_own():
+    """Maps of different sizes stacked with -inf past each (``stacked_maps``) give the peaks that each map
+    gives alone, also where a smaller map's peak lies on its own last row or column."""
+    torch.manual_seed(0)
+    maps = [torch.randn(2, 9, 12), torch.randn(2, 7, 5), torch.randn(2, 4, 12)]
+    maps[1][0, 6, 2] = maps[1][1, 3, 4] = 10.0  # on the last row / column of the 7 x 5 map
+    stacked, rows, cols = stacked_maps(maps)
+    assert stacked.shape == (2, 3, 9, 12) and rows.tolist() == [9, 7, 4] and cols.tolist() == [12, 5, 12]
+    row, col, peak = refined_peak(stacked.flatten(0, 1), (rows.repeat(2), cols.repeat(2)))
+    for s, scores in enumerate(maps):
+        want = torch.stack(refined_peak(scores), -1)
+        torch.testing.assert_close(torch.stack([row, col, peak], -1).view(2, 3, 3)[:, s], want, atol=0, rtol=0)
+    at = torch.stack([row, col], -1).view(2, 3, 2)[:, 1]
+    assert float(at[0, 0]) == 6.0 and float(at[1, 1]) == 4.0  # the border axis stays on its cell
+
+
+def test_map_on_threads_shares_items_out_keeping_order_mode_and_errors():
+    """With 2 torch threads both threads take items, each on one intra-op thread in the caller's
+    inference mode, results in the items' order; a worker's error reaches the caller; with 1 thread
+    it is a plain loop on the caller's thread."""
+    threads = torch.get_num_threads()
+    seen = []
+
+    def work(item: int) -> int:
+        time.sleep(0.05)
+        seen.append((threading.get_ident(), torch.get_num_threads(), torch.is_inference_mode_enabled()))
+        return item * item
+
+    try:
+        torch.set_num_threads(2)
+        with torch.inference_mode():
+            assert map_on_threads(work, range(6)) == [0, 1, 4, 9, 16, 25]
+        assert len({ident for ident, _, _ in seen}) == 2 and {(n, mode) for _, n, mode in seen} == {(1, True)}
+        assert torch.get_num_threads() == 2
+
+        def fails(item: int) -> int:
+            if item == 3:
+                raise ValueError("item 3")
+            return work(item)
+
+        with pytest.raises(ValueError, match="item 3"):
+            map_on_threads(fails, range(6))
+        torch.set_num_threads(1)
+        seen.clear()
+        assert map_on_threads(work, range(3)) == [0, 1, 4]
+        assert {ident for ident, _, _ in seen} == {threading.get_ident()}
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_hncc_on_two_threads_matches_as_on_one(hncc):
+    """The taps' NCC shared out between two threads (``map_on_threads``) gives the one-thread match."""
+    image = torch.from_numpy(textured_scene(12))[None]
+    template = image[:, 80:112, 140:172].clone()
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = hncc.match_with_places(image, template, 3)
+        torch.set_num_threads(2)
+        two = hncc.match_with_places(image, template, 3)
+    finally:
+        torch.set_num_threads(threads)
+    torch.testing.assert_close(two[0], one[0], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(two[1][0], one[1][0], atol=1e-5, rtol=1e-5)
+    assert abs(float(one[0][0, 0]) - 156) < 1.5 and abs(float(one[0][0, 1]) - 96) < 1.5
 
 
 @pytest.mark.parametrize("row, col, h, w", [(40, 40, 32, 32), (101, 150, 32, 32), (190, 23, 48, 20), (0, 224, 32, 32),

@@ -28,6 +28,7 @@ from torch import nn
 from torch.nn.modules.utils import _pair
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 from torchvision.models import MobileNet_V2_Weights, VGG16_Weights
+from torchvision.models.feature_extraction import create_feature_extractor
 
 from pipeline.perception.weights import require_checkpoint
 
@@ -135,7 +136,9 @@ class FeatureExtractor(nn.Module):
         """uint8 (B, H, W, 3) -> normalised float (B, 3, H + 2 c, W + 2 c), border replicated by
         c = ``context`` px (default ``context_px``)."""
         context = self.context_px if context is None else context
-        pixels = (images.permute(0, 3, 1, 2).float() - self.pixel_mean) / self.pixel_std
+        # planar before the arithmetic: on the permuted (channels-last) view, normalising and padding
+        # took 2.0 ms of a 256 x 256 image, against 0.8 ms (the same values)
+        pixels = (images.permute(0, 3, 1, 2).contiguous().float() - self.pixel_mean) / self.pixel_std
         if context:
             pixels = F.pad(pixels, [context] * 4, mode="replicate")
         return pixels.contiguous(memory_format=torch.channels_last)
@@ -199,8 +202,11 @@ def _fold_batch_norms(module: nn.Module) -> nn.Module:
 class MultiTapExtractor(FeatureExtractor):
     """uint8 (B, H, W, 3) images -> one feature map per tap, each (B, C_k, ceil(H/S_k), ceil(W/S_k)).
 
-    One forward pass through ``features`` up to the block of the deepest tap (a copy, with each
-    BatchNorm folded into its convolution); forward hooks keep the tapped outputs. Padding as in ``FeatureExtractor``, with the context of the widest receptive
+    A copy of ``features`` up to the block of the deepest tap, each BatchNorm folded into its
+    convolution, read through torchvision's feature-extraction graph (``create_feature_extractor``):
+    one graph per set of taps asked for, which runs only what they need and stops at the deepest
+    (block 4's expansion ``4.conv.0`` skips the rest of block 4: 1.2-1.9 ms of an 11 ms pass, same
+    maps to the bit). Padding as in ``FeatureExtractor``, with the context of the widest receptive
     field rounded up to whole cells of the coarsest tap, so every tap crops whole cells and cell
     (p, q) of tap k keeps its place at pixel (q, p) * S_k + const_k for every image size."""
 
@@ -212,11 +218,7 @@ class MultiTapExtractor(FeatureExtractor):
         widest = max(tap.receptive_field for tap in self.taps)
         super().__init__(_fold_batch_norms(copy.deepcopy(features[:last_block + 1]).eval()), coarsest, widest,
                          pixel_mean, pixel_std, name)
-        modules = dict(self.body.named_modules())
-        self._outputs: dict[str, torch.Tensor] = {}
-        for tap in self.taps:
-            modules[tap.module].register_forward_hook(
-                lambda _module, _inputs, output, key=tap.module: self._outputs.__setitem__(key, output))
+        self._graphs: dict[tuple[str, ...], nn.Module] = {}  # not submodules: they share the body's layers
 
     @classmethod
     def from_torchvision(cls, backbone: str, taps: tuple[str, ...], download: bool = False) -> "MultiTapExtractor":
@@ -227,14 +229,13 @@ class MultiTapExtractor(FeatureExtractor):
 
     def forward(self, images: torch.Tensor, taps: tuple[int, ...] | None = None) -> list[torch.Tensor]:
         """The maps of ``taps`` (indices into ``self.taps``, default all), in that order. The pass
-        stops after the block of the deepest one, and the border context is the one they need: the
-        maps are those of the full pass (a cell never sees past its context), at less cost."""
+        runs only what they need, and the border context is the one they need: the maps are those of
+        the full pass (a cell never sees past its context), at less cost."""
         taps = tuple(range(len(self.taps))) if taps is None else taps
         wanted = [self.taps[k] for k in taps]
         context = context_px(max(t.receptive_field for t in wanted), max(t.stride for t in wanted))
-        last_block = max(int(t.module.split(".")[0]) for t in wanted)
-        self._outputs.clear()
-        self.body[:last_block + 1](self.padded_input(images, context))
-        features = [_crop_cells(self._outputs[tap.module], context // tap.stride) for tap in wanted]
-        self._outputs.clear()
-        return features
+        modules = tuple(t.module for t in wanted)
+        if modules not in self._graphs:
+            self._graphs[modules] = create_feature_extractor(self.body, list(dict.fromkeys(modules))).eval()
+        outputs = self._graphs[modules](self.padded_input(images, context))
+        return [_crop_cells(outputs[tap.module], context // tap.stride) for tap in wanted]

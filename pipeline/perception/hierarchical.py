@@ -59,8 +59,8 @@ import torch.nn.functional as F
 from pipeline.perception.backbones import BACKBONES, MultiTapExtractor
 from pipeline.perception.base import TemplateContext, TemplateMatcher, as_image_batch
 from pipeline.perception.explanation import MatchExplanation, best_score_near, place_cell
-from pipeline.perception.ncc import CENTRINGS, FeatureMapNCC, TemplateSpectra, refined_peak
-from pipeline.perception.threads import one_thread
+from pipeline.perception.ncc import CENTRINGS, FeatureMapNCC, TemplateSpectra, refined_peak, stacked_maps
+from pipeline.perception.threads import map_on_threads, one_thread
 
 MIN_TEMPLATE_CELLS = 3
 
@@ -398,7 +398,8 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         if prepared.enlarge > 1:
             images = resize_images(images, tuple(round(n * prepared.enlarge) for n in images.shape[1:3]))
         features = self.extractor(images, prepared.taps)
-        return {k: FeatureMapNCC(f, spectra.centring) for k, f, spectra in zip(prepared.taps, features, prepared.spectra)}
+        maps = map_on_threads(lambda tap: FeatureMapNCC(*tap), zip(features, (s.centring for s in prepared.spectra)))
+        return dict(zip(prepared.taps, maps))
 
     def _fused(self, maps: dict[int, FeatureMapNCC], prepared: PreparedTemplates,
                all_pairs: bool = False) -> tuple[list[torch.Tensor], int]:
@@ -408,8 +409,8 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         fine = min(strides)
         weights = torch.tensor([self.weights[k] for k in prepared.taps])
         weights = (weights / weights.sum()).tolist()
-        scores = [_best_part(maps[k].scores(spectra, all_pairs), maps[k].size, cells, offsets)  # [tap][scale]
-                  for k, spectra, cells, offsets in zip(prepared.taps, prepared.spectra, prepared.cells, prepared.offsets)]
+        scores = map_on_threads(lambda tap: _best_part(maps[tap[0]].scores(tap[1], all_pairs), maps[tap[0]].size, *tap[2:]),
+                                zip(prepared.taps, prepared.spectra, prepared.cells, prepared.offsets))  # [tap][scale]
         finest = strides.index(fine)
         fused = []
         with one_thread():
@@ -487,11 +488,12 @@ class HierarchicalNCCMatcher(TemplateMatcher):
     @one_thread()
     def _peaks(self, fused: list[torch.Tensor], stride: int, prepared: PreparedTemplates) -> torch.Tensor:
         """Each scale's refined peak in the caller's px: (B, scales, 3) x, y, score."""
-        peaks = []
-        for scores, (h, w) in zip(fused, prepared.sizes):
-            row, col, peak = refined_peak(scores)
-            peaks.append(torch.stack([*_centre_px(row, col, stride, (h, w), prepared.enlarge), peak], -1))
-        return torch.stack(peaks, 1)
+        stacked, rows, cols = stacked_maps(fused)
+        batch, scales = stacked.shape[:2]
+        row, col, peak = refined_peak(stacked.flatten(0, 1), (rows.repeat(batch), cols.repeat(batch)))
+        x, y = _centre_px(row.view(batch, scales), col.view(batch, scales), stride, _sides(prepared, rows.device),
+                          prepared.enlarge)
+        return torch.stack([x, y, peak.view(batch, scales)], -1)
 
     def _best_of_scales(self, peaks: torch.Tensor) -> torch.Tensor:
         """(B, scales, 3) per-scale peaks -> (B, 4) x, y, score of the best scale and the refined sigma."""
@@ -506,18 +508,17 @@ class HierarchicalNCCMatcher(TemplateMatcher):
                 separation_px: float) -> list[list[tuple[float, float, float]]]:
         """Per image, up to ``count`` places (x, y in the caller's px, fused score), best first, each a
         local maximum of some scale's fused map and at least ``separation_px`` from the others."""
-        per_scale = []
-        for scores, (h, w) in zip(fused, prepared.sizes):
-            # local maxima of every scale: 2 x 2 cell maxima that top their 3 x 3 neighbours (a 5 x 5
-            # max-pool on the full grid costs 4x more)
-            pooled, cells = F.max_pool2d(scores[:, None], 2, 2, ceil_mode=True, return_indices=True)
-            local = torch.where(pooled == F.max_pool2d(pooled, 3, 1, 1), pooled, -math.inf).flatten(1)
-            top = local.topk(min(2 * count, local.shape[1]), dim=1)
-            cell = cells.flatten(1).gather(1, top.indices)  # flat index on the fine grid
-            width = scores.shape[-1]
-            per_scale.append(torch.stack([*_centre_px(cell // width, cell % width, stride, (h, w), prepared.enlarge),
-                                          top.values], -1))
-        found = torch.cat(per_scale, 1)  # (B, scales * 2K, 3)
+        stacked, _, _ = stacked_maps(fused)  # (B, scales, H, W)
+        # local maxima of every scale: 2 x 2 cell maxima that top their 3 x 3 neighbours (a 5 x 5
+        # max-pool on the full grid costs 4x more)
+        pooled, cells = F.max_pool2d(stacked, 2, 2, ceil_mode=True, return_indices=True)
+        local = torch.where(pooled == F.max_pool2d(pooled, 3, 1, 1), pooled, -math.inf).flatten(2)
+        top = local.topk(min(2 * count, local.shape[2]), dim=2)
+        cell = cells.flatten(2).gather(2, top.indices)  # flat index on the fine grid, (B, scales, 2K)
+        width = stacked.shape[-1]
+        h, w = (side[:, None] for side in _sides(prepared, stacked.device))
+        found = torch.stack([*_centre_px(cell // width, cell % width, stride, (h, w), prepared.enlarge), top.values],
+                            -1).flatten(1, 2)  # (B, scales * 2K, 3)
         found = found.gather(1, found[..., 2].argsort(1, descending=True)[..., None].expand_as(found))
         places = []
         for peaks in found.tolist():  # greedy: best first, each new place >= separation_px from the kept ones
@@ -643,11 +644,17 @@ def verified_single_layer(backbone: str = "mobilenet_v2", **kwargs) -> Hierarchi
                                   name=f"cnn_{backbone}_verified", **kwargs)
 
 
-def _centre_px(row: torch.Tensor, col: torch.Tensor, stride: int, size: tuple[int, int],
+def _centre_px(row: torch.Tensor, col: torch.Tensor, stride: int, size: tuple,
                enlarge: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Caller's px (x, y) of the centre of a (h, w) = ``size`` template whose top-left corner lies on
-    fine-grid cell (row, col) (stride px per cell) of an image enlarged by ``enlarge``."""
+    """Caller's px (x, y) of the centre of a (h, w) = ``size`` template (ints, or tensors that broadcast
+    with row and col) whose top-left corner lies on fine-grid cell (row, col) (stride px per cell) of an
+    image enlarged by ``enlarge``."""
     return (col * stride + size[1] / 2) / enlarge, (row * stride + size[0] / 2) / enlarge
+
+
+def _sides(prepared: PreparedTemplates, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The scaled templates' heights and widths (scales,), enlarged px (``PreparedTemplates.sizes``)."""
+    return torch.tensor(prepared.sizes, device=device).unbind(1)
 
 
 @one_thread()

@@ -6,6 +6,7 @@ caller's job.
 """
 
 import copy
+import math
 from collections.abc import Sequence
 
 import torch
@@ -68,29 +69,44 @@ def ncc_map(features: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
 
 
 @one_thread()
-def refined_peak(scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def refined_peak(scores: torch.Tensor, valid: tuple[torch.Tensor, torch.Tensor] | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Peak of each (B, H, W) score map with sub-cell refinement: (row, col, score), each (B,).
 
     A parabola through the peak and its two neighbours, per axis, moves the peak by at most half a
-    cell; on the map border that axis stays on the integer cell. Rows and cols are float cells."""
+    cell; on the map border that axis stays on the integer cell. Rows and cols are float cells.
+    valid: per map, its rows and cols (B,) each, for maps of different sizes stacked in one tensor
+    (``stacked_maps``: the cells past them are -inf); None: every map fills (H, W)."""
     batch, height, width = scores.shape
     flat_index = scores.reshape(batch, -1).argmax(1)
     row, col = flat_index // width, flat_index % width
     index = torch.arange(batch, device=scores.device)
     peak = scores[index, row, col]
+    rows, cols = (height, width) if valid is None else valid
 
     def offset(before: torch.Tensor, after: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
         curvature = before - 2 * peak + after
         shift = torch.where(curvature < 0, 0.5 * (before - after) / curvature.clamp(max=-1e-12), 0.0)
         return torch.where(inside, shift.clamp(-0.5, 0.5), 0.0)
 
-    row_inside = (row > 0) & (row < height - 1)
-    col_inside = (col > 0) & (col < width - 1)
+    row_inside = (row > 0) & (row < rows - 1)
+    col_inside = (col > 0) & (col < cols - 1)
     up = scores[index, (row - 1).clamp(min=0), col]
     down = scores[index, (row + 1).clamp(max=height - 1), col]
     left = scores[index, row, (col - 1).clamp(min=0)]
     right = scores[index, row, (col + 1).clamp(max=width - 1)]
     return row + offset(up, down, row_inside), col + offset(left, right, col_inside), peak
+
+
+def stacked_maps(maps: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """S score maps (B, H_s, W_s) -> (B, S, max H_s, max W_s), -inf past each map, and each map's
+    rows and cols (S,), so that peaks and local maxima of all of them are found in one pass."""
+    rows = torch.tensor([m.shape[-2] for m in maps], device=maps[0].device)
+    cols = torch.tensor([m.shape[-1] for m in maps], device=maps[0].device)
+    stacked = maps[0].new_full((maps[0].shape[0], len(maps), int(rows.max()), int(cols.max())), -math.inf)
+    for s, scores in enumerate(maps):
+        stacked[:, s, :scores.shape[-2], :scores.shape[-1]] = scores
+    return stacked, rows, cols
 
 
 CENTRINGS = ("window", "image")

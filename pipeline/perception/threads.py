@@ -1,17 +1,28 @@
-"""One intra-op thread for the matchers' light tensor work.
+"""Threads for the matchers' tensor work: one intra-op thread for light steps, and independent
+steps shared out between threads.
 
 Every entry point sets ``OMP_WAIT_POLICY=PASSIVE`` (``scripts/_runtime_env.py``): spin-waiting
 OpenMP threads made matches 2-15x slower whenever another process held a core. With passive threads
 every parallel operation pays for waking the other thread, which costs more than the work in the
 matchers' hundreds of small element-wise steps per match (window sums, normalisation, fusion, peaks:
 three such operations on a 16-channel 129 x 129 float64 map took 626 us on 2 threads and 237 us on
-one). Those steps run on one thread; the heavy ones (the backbone, FFTs, the products of spectra)
-keep the caller's thread count.
+one). Those steps run on one thread (``one_thread``); the heavy ones (the backbone, FFTs, the products
+of spectra) keep the caller's thread count. Where a match has independent pieces (one per backbone
+tap), ``map_on_threads`` runs them side by side instead, each on one thread: one wake-up per piece
+rather than one per operation.
 """
 
+import threading
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from typing import TypeVar
 
 import torch
+
+Item, Result = TypeVar("Item"), TypeVar("Result")
+_workers: ThreadPoolExecutor | None = None
+_workers_lock = threading.Lock()
 
 
 @contextmanager
@@ -25,3 +36,42 @@ def one_thread():
         yield
     finally:
         torch.set_num_threads(threads)
+
+
+def map_on_threads(fn: Callable[[Item], Result], items: Iterable[Item]) -> list[Result]:
+    """``[fn(item) for item in items]``, the items taken in turn by this thread and, with torch set to
+    n >= 2 intra-op threads, by up to n - 1 pooled worker threads, each on one intra-op thread and in
+    the caller's inference mode. ``fn`` must not depend on the other items' calls; each result is the
+    one the loop would give (the same operations on the same tensors), only the timing differs. With
+    one intra-op thread it is that loop."""
+    items = list(items)
+    helpers = min(torch.get_num_threads(), len(items)) - 1
+    if helpers < 1:
+        return [fn(item) for item in items]
+    results: list = [None] * len(items)
+    pending = iter(enumerate(items))
+    lock, inference = threading.Lock(), torch.is_inference_mode_enabled()
+
+    def take_turns() -> None:
+        with torch.inference_mode(inference), one_thread():
+            while True:
+                with lock:
+                    index, item = next(pending, (None, None))
+                if index is None:
+                    return
+                results[index] = fn(item)
+
+    turns = [_pool().submit(take_turns) for _ in range(helpers)]
+    take_turns()
+    for turn in turns:
+        turn.result()  # re-raises a worker's error here
+    return results
+
+
+def _pool() -> ThreadPoolExecutor:
+    """The process's worker threads for ``map_on_threads``, made on first use (one per core but one)."""
+    global _workers
+    with _workers_lock:
+        if _workers is None:
+            _workers = ThreadPoolExecutor(max(1, torch.get_num_threads() - 1), thread_name_prefix="match")
+        return _workers
