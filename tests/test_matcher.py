@@ -12,7 +12,7 @@ import torchvision
 from torch import nn
 
 from pipeline.perception import MATCHER_NAMES, DeepNCCMatcher, HierarchicalNCCMatcher, make_matcher
-from pipeline.perception.backbones import (BACKBONES, FeatureExtractor, MultiTapExtractor, choose_layer,
+from pipeline.perception.backbones import (BACKBONES, FeatureExtractor, MultiTapExtractor, _row_bands, choose_layer,
                                            layer_geometries, tap_geometry)
 from pipeline.perception.hierarchical import PART_NAMES, LookAlikes, Verification
 from pipeline.perception.ncc import FeatureMapNCC, TemplateSpectra, ncc_map, refined_peak, stacked_maps
@@ -222,6 +222,28 @@ def test_a_subset_of_taps_gives_the_full_pass_maps(cnn):
         torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
 
 
+@pytest.mark.parametrize("shape", [(1, 256, 256, 3), (1, 203, 118, 3), (3, 64, 80, 3), (1, 30, 40, 3)])
+def test_the_pass_shared_out_between_threads_gives_the_same_maps(cnn, shape):
+    """Two threads split a batch by images and one image by bands of rows (``_row_bands``; a template-sized
+    image stays whole): every tap's map is the one-thread pass's, to the bit."""
+    extractor = MultiTapExtractor.from_torchvision("mobilenet_v2", ("1", "4.conv.0", "7.conv.0"))
+    image = torch.from_numpy(np.stack([textured_scene(20 + b, 256)[:shape[1], :shape[2]] for b in range(shape[0])]))
+    threads = torch.get_num_threads()
+    try:
+        with torch.inference_mode():
+            torch.set_num_threads(1)
+            one = extractor(image)
+            torch.set_num_threads(2)
+            two = extractor(image)
+    finally:
+        torch.set_num_threads(threads)
+    assert [tuple(m.shape) for m in two] == [tuple(m.shape) for m in one]
+    assert all(torch.equal(a, b) for a, b in zip(two, one))
+    context = 32  # block 7's (RF 59 px) in whole cells of 8 px
+    bands = _row_bands(extractor.padded_input(image, context), context, 8, 2)
+    assert len(bands) == (2 if shape[0] == 1 and shape[1] >= 4 * context else 1)
+
+
 def test_tapped_features_equal_the_truncated_backbone(cnn):
     """Folding the BatchNorms and reading through the feature-extraction graph change nothing but rounding."""
     features = torchvision.models.get_model("mobilenet_v2", weights=BACKBONES["mobilenet_v2"].weights).features
@@ -271,8 +293,12 @@ def test_map_on_threads_shares_items_out_keeping_order_mode_and_errors():
                 raise ValueError("item 3")
             return work(item)
 
+        seen.clear()
         with pytest.raises(ValueError, match="item 3"):
-            map_on_threads(fails, range(6))
+            map_on_threads(fails, range(12))
+        done = len(seen)
+        time.sleep(0.2)
+        assert done == len(seen) < 11  # every thread stopped before the error was raised, short of the end
         torch.set_num_threads(1)
         seen.clear()
         assert map_on_threads(work, range(3)) == [0, 1, 4]

@@ -30,6 +30,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 from torchvision.models import MobileNet_V2_Weights, VGG16_Weights
 from torchvision.models.feature_extraction import create_feature_extractor
 
+from pipeline.perception.threads import map_on_threads
 from pipeline.perception.weights import require_checkpoint
 
 MIN_TEMPLATE_CELLS = 8
@@ -230,12 +231,53 @@ class MultiTapExtractor(FeatureExtractor):
     def forward(self, images: torch.Tensor, taps: tuple[int, ...] | None = None) -> list[torch.Tensor]:
         """The maps of ``taps`` (indices into ``self.taps``, default all), in that order. The pass
         runs only what they need, and the border context is the one they need: the maps are those of
-        the full pass (a cell never sees past its context), at less cost."""
+        the full pass (a cell never sees past its context), at less cost. With n >= 2 torch threads
+        the pass is shared out between n threads (``map_on_threads``): a batch by its images, one
+        image by bands of rows (``_row_bands``); the maps are the same to the bit."""
         taps = tuple(range(len(self.taps))) if taps is None else taps
         wanted = [self.taps[k] for k in taps]
-        context = context_px(max(t.receptive_field for t in wanted), max(t.stride for t in wanted))
+        stride = max(t.stride for t in wanted)
+        context = context_px(max(t.receptive_field for t in wanted), stride)
         modules = tuple(t.module for t in wanted)
         if modules not in self._graphs:
             self._graphs[modules] = create_feature_extractor(self.body, list(dict.fromkeys(modules))).eval()
-        outputs = self._graphs[modules](self.padded_input(images, context))
-        return [_crop_cells(outputs[tap.module], context // tap.stride) for tap in wanted]
+        padded, threads = self.padded_input(images, context), torch.get_num_threads()
+        if threads > 1 and len(padded) > 1:
+            pieces, joined = list(padded.tensor_split(min(threads, len(padded)))), 0
+        else:
+            pieces, joined = _row_bands(padded, context, stride, threads), -2
+        outputs = map_on_threads(self._graphs[modules], pieces)
+        return [_crop_cells(_joined([out[tap.module] for out in outputs], context // tap.stride, joined),
+                            context // tap.stride) for tap in wanted]
+
+
+def _joined(maps: list[torch.Tensor], cells: int, dim: int) -> torch.Tensor:
+    """One tap's maps of the pieces of a pass (``MultiTapExtractor.forward``; ``dim`` 0: images, -2: bands
+    of rows, each with ``cells`` cells of context above and below) -> the whole pass's map before its
+    context is cropped, in its layout (channels-last, the same size): a reduction over a map (its channel
+    means) adds in the order of its memory, so a compact copy would round them differently."""
+    if len(maps) == 1:
+        return maps[0]
+    if dim == 0:
+        return torch.cat(maps).contiguous(memory_format=torch.channels_last)
+    interiors = [m[..., cells:m.shape[-2] - cells, :] for m in maps]
+    rows = sum(m.shape[-2] for m in interiors) + 2 * cells
+    whole = torch.empty((*maps[0].shape[:2], rows, maps[0].shape[-1]), dtype=maps[0].dtype, device=maps[0].device,
+                        memory_format=torch.channels_last)
+    top = cells  # the context rows above and below stay unset: cropped at once
+    for interior in interiors:
+        whole[..., top:top + interior.shape[-2], :] = interior
+        top += interior.shape[-2]
+    return whole
+
+
+def _row_bands(padded: torch.Tensor, context: int, stride: int, count: int) -> list[torch.Tensor]:
+    """A padded input (B, 3, H + 2 c, W + 2 c) -> ``count`` bands of its rows, each an image band (rows
+    starting on a multiple of ``stride`` px, so its cells lie on the full grid) with the c = ``context``
+    px above and below it; or the input whole where a band would be under 2 c rows (a template). One
+    256 x 256 image in 2 bands, each pass on its own thread: 1.13-1.2x faster than the whole on 2."""
+    rows = padded.shape[-2] - 2 * context
+    if count < 2 or rows < 2 * context * count:
+        return [padded]
+    edges = [round(rows * i / count / stride) * stride for i in range(count)] + [rows]
+    return [padded[..., top:bottom + 2 * context, :] for top, bottom in zip(edges, edges[1:])]

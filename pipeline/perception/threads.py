@@ -42,29 +42,38 @@ def map_on_threads(fn: Callable[[Item], Result], items: Iterable[Item]) -> list[
     """``[fn(item) for item in items]``, the items taken in turn by this thread and, with torch set to
     n >= 2 intra-op threads, by up to n - 1 pooled worker threads, each on one intra-op thread and in
     the caller's inference mode. ``fn`` must not depend on the other items' calls; each result is the
-    one the loop would give (the same operations on the same tensors), only the timing differs. With
-    one intra-op thread it is that loop."""
+    one the loop would give (the same operations on the same tensors), only the timing differs. An error
+    in any call stops the others taking items and is raised once every thread has stopped. With one
+    intra-op thread it is that loop."""
     items = list(items)
     helpers = min(torch.get_num_threads(), len(items)) - 1
     if helpers < 1:
         return [fn(item) for item in items]
     results: list = [None] * len(items)
     pending = iter(enumerate(items))
-    lock, inference = threading.Lock(), torch.is_inference_mode_enabled()
+    lock, failed, inference = threading.Lock(), threading.Event(), torch.is_inference_mode_enabled()
 
     def take_turns() -> None:
         with torch.inference_mode(inference), one_thread():
-            while True:
+            while not failed.is_set():
                 with lock:
                     index, item = next(pending, (None, None))
                 if index is None:
                     return
-                results[index] = fn(item)
+                try:
+                    results[index] = fn(item)
+                except BaseException:
+                    failed.set()  # the others take no more items
+                    raise
 
     turns = [_pool().submit(take_turns) for _ in range(helpers)]
-    take_turns()
-    for turn in turns:
-        turn.result()  # re-raises a worker's error here
+    try:
+        take_turns()
+    finally:
+        errors = [turn.exception() for turn in turns]  # waits: nothing runs on once this returns or raises
+    for error in errors:
+        if error is not None:
+            raise error
     return results
 
 
