@@ -78,7 +78,8 @@ def map_on_threads(fn: Callable[[Item], Result], items: Iterable[Item]) -> list[
 
 
 def _pool() -> ThreadPoolExecutor:
-    """The process's worker threads for ``map_on_threads``, made on first use (one per core but one)."""
+    """The process's worker threads for ``map_on_threads``, made on first use: one fewer than torch's
+    intra-op threads then (at least one)."""
     global _workers
     with _workers_lock:
         if _workers is None:
