@@ -271,8 +271,8 @@ def test_peaks_of_stacked_maps_are_each_map_s_own():
 
 def test_map_on_threads_shares_items_out_keeping_order_mode_and_errors():
     """With 2 torch threads both threads take items, each on one intra-op thread in the caller's
-    inference mode, results in the items' order; a worker's error reaches the caller; with 1 thread
-    it is a plain loop on the caller's thread."""
+    inference mode, results in the items' order; with 4 threads and 2 items, two threads on 2 each; a
+    worker's error reaches the caller; with 1 thread it is a plain loop on the caller's thread."""
     threads = torch.get_num_threads()
     seen = []
 
@@ -287,6 +287,10 @@ def test_map_on_threads_shares_items_out_keeping_order_mode_and_errors():
             assert map_on_threads(work, range(6)) == [0, 1, 4, 9, 16, 25]
         assert len({ident for ident, _, _ in seen}) == 2 and {(n, mode) for _, n, mode in seen} == {(1, True)}
         assert torch.get_num_threads() == 2
+        torch.set_num_threads(4)
+        seen.clear()
+        assert map_on_threads(work, range(2)) == [0, 1] and {n for _, n, _ in seen} == {2}
+        torch.set_num_threads(2)
 
         def fails(item: int) -> int:
             if item == 3:

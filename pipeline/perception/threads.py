@@ -8,8 +8,8 @@ matchers' hundreds of small element-wise steps per match (window sums, normalisa
 three such operations on a 16-channel 129 x 129 float64 map took 626 us on 2 threads and 237 us on
 one). Those steps run on one thread (``one_thread``); the heavy ones (the backbone, FFTs, the products
 of spectra) keep the caller's thread count. Where a match has independent pieces (one per backbone
-tap), ``map_on_threads`` runs them side by side instead, each on one thread: one wake-up per piece
-rather than one per operation.
+tap, one per band of the backbone's pass), ``map_on_threads`` runs them side by side instead, each on
+its share of the threads (one each on 2 cores): one wake-up per piece rather than one per operation.
 """
 
 import threading
@@ -26,35 +26,41 @@ _workers_lock = threading.Lock()
 
 
 @contextmanager
-def one_thread():
-    """Run the block (or, as ``@one_thread()``, the function) on one intra-op thread, then restore the
-    caller's count. Nesting is safe; the count is per process, so threads running torch work beside
-    the matcher see it too."""
+def intra_op_threads(count: int):
+    """Run the block (or, as ``@intra_op_threads(n)()``, the function) on ``count`` intra-op threads, then
+    restore the caller's count. Nesting is safe; the count is per process, so threads running torch work
+    beside the matcher see it too."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(count)
     try:
         yield
     finally:
         torch.set_num_threads(threads)
 
 
+def one_thread():
+    """``intra_op_threads(1)``, as a block or, as ``@one_thread()``, a function."""
+    return intra_op_threads(1)
+
+
 def map_on_threads(fn: Callable[[Item], Result], items: Iterable[Item]) -> list[Result]:
     """``[fn(item) for item in items]``, the items taken in turn by this thread and, with torch set to
-    n >= 2 intra-op threads, by up to n - 1 pooled worker threads, each on one intra-op thread and in
-    the caller's inference mode. ``fn`` must not depend on the other items' calls; each result is the
-    one the loop would give (the same operations on the same tensors), only the timing differs. An error
-    in any call stops the others taking items and is raised once every thread has stopped. With one
-    intra-op thread it is that loop."""
+    n >= 2 intra-op threads, by pooled worker threads: k = min(n, len(items)) threads in all, each on
+    n // k intra-op threads (one each on 2 cores) and in the caller's inference mode. ``fn`` must not
+    depend on the other items' calls; each result is the one the loop would give (the same operations
+    on the same tensors), only the timing differs. An error in any call stops the others taking items
+    and is raised once every thread has stopped. With one intra-op thread it is that loop."""
     items = list(items)
-    helpers = min(torch.get_num_threads(), len(items)) - 1
-    if helpers < 1:
+    threads = torch.get_num_threads()
+    takers = min(threads, len(items))
+    if takers < 2:
         return [fn(item) for item in items]
     results: list = [None] * len(items)
     pending = iter(enumerate(items))
     lock, failed, inference = threading.Lock(), threading.Event(), torch.is_inference_mode_enabled()
 
     def take_turns() -> None:
-        with torch.inference_mode(inference), one_thread():
+        with torch.inference_mode(inference), intra_op_threads(threads // takers):
             while not failed.is_set():
                 with lock:
                     index, item = next(pending, (None, None))
@@ -66,7 +72,7 @@ def map_on_threads(fn: Callable[[Item], Result], items: Iterable[Item]) -> list[
                     failed.set()  # the others take no more items
                     raise
 
-    turns = [_pool().submit(take_turns) for _ in range(helpers)]
+    turns = [_pool().submit(take_turns) for _ in range(takers - 1)]
     try:
         take_turns()
     finally:
