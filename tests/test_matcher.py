@@ -225,7 +225,8 @@ def test_a_subset_of_taps_gives_the_full_pass_maps(cnn):
 @pytest.mark.parametrize("shape", [(1, 256, 256, 3), (1, 203, 118, 3), (3, 64, 80, 3), (1, 30, 40, 3)])
 def test_the_pass_shared_out_between_threads_gives_the_same_maps(cnn, shape):
     """Two threads split a batch by images and one image by bands of rows (``_row_bands``; a template-sized
-    image stays whole): every tap's map is the one-thread pass's, to the bit."""
+    image stays whole): every tap's map is the one-thread pass's, to the bit, in its layout, and the
+    ``planar`` maps too, contiguous."""
     extractor = MultiTapExtractor.from_torchvision("mobilenet_v2", ("1", "4.conv.0", "7.conv.0"))
     image = torch.from_numpy(np.stack([textured_scene(20 + b, 256)[:shape[1], :shape[2]] for b in range(shape[0])]))
     threads = torch.get_num_threads()
@@ -234,11 +235,12 @@ def test_the_pass_shared_out_between_threads_gives_the_same_maps(cnn, shape):
             torch.set_num_threads(1)
             one = extractor(image)
             torch.set_num_threads(2)
-            two = extractor(image)
+            two, planar = extractor(image), extractor(image, planar=True)
     finally:
         torch.set_num_threads(threads)
-    assert [tuple(m.shape) for m in two] == [tuple(m.shape) for m in one]
-    assert all(torch.equal(a, b) for a, b in zip(two, one))
+    assert [tuple(m.shape) for m in two] == [tuple(m.shape) for m in planar] == [tuple(m.shape) for m in one]
+    assert all(torch.equal(a, b) and a.stride() == b.stride() for a, b in zip(two, one))
+    assert all(torch.equal(a, b) and a.is_contiguous() for a, b in zip(planar, one))
     context = 32  # block 7's (RF 59 px) in whole cells of 8 px
     bands = _row_bands(extractor.padded_input(image, context), context, 8, 2)
     assert len(bands) == (2 if shape[0] == 1 and shape[1] >= 4 * context else 1)

@@ -228,12 +228,15 @@ class MultiTapExtractor(FeatureExtractor):
         transform = weights.transforms()
         return cls(features, taps, transform.mean, transform.std, name=f"{backbone}{{{','.join(taps)}}}")
 
-    def forward(self, images: torch.Tensor, taps: tuple[int, ...] | None = None) -> list[torch.Tensor]:
+    def forward(self, images: torch.Tensor, taps: tuple[int, ...] | None = None, planar: bool = False
+                ) -> list[torch.Tensor]:
         """The maps of ``taps`` (indices into ``self.taps``, default all), in that order. The pass
         runs only what they need, and the border context is the one they need: the maps are those of
         the full pass (a cell never sees past its context), at less cost. With n >= 2 torch threads
         the pass is shared out between n threads (``map_on_threads``): a batch by its images, one
-        image by bands of rows (``_row_bands``); the maps are the same to the bit."""
+        image by bands of rows (``_row_bands``); the maps are the same to the bit. ``planar``: the
+        maps are returned contiguous (B, C, H, W), as ``ncc.FeatureMapNCC`` reads them, instead of the
+        pass's channels-last layout: the same values, one copy fewer per tap (_whole_map)."""
         taps = tuple(range(len(self.taps))) if taps is None else taps
         wanted = [self.taps[k] for k in taps]
         stride = max(t.stride for t in wanted)
@@ -247,19 +250,30 @@ class MultiTapExtractor(FeatureExtractor):
         else:
             pieces, joined = _row_bands(padded, context, stride, threads), -2
         outputs = map_on_threads(self._graphs[modules], pieces)
-        return [_crop_cells(_joined([out[tap.module] for out in outputs], context // tap.stride, joined),
-                            context // tap.stride) for tap in wanted]
+        return [_whole_map([out[tap.module] for out in outputs], context // tap.stride, joined, planar)
+                for tap in wanted]
 
 
-def _joined(maps: list[torch.Tensor], cells: int, dim: int) -> torch.Tensor:
+def _whole_map(maps: list[torch.Tensor], cells: int, dim: int, planar: bool) -> torch.Tensor:
     """One tap's maps of the pieces of a pass (``MultiTapExtractor.forward``; ``dim`` 0: images, -2: bands
-    of rows, each with ``cells`` cells of context above and below) -> the whole pass's map before its
-    context is cropped, in its layout (channels-last, the same size): a reduction over a map (its channel
-    means) adds in the order of its memory, so a compact copy would round them differently."""
+    of rows; each piece with ``cells`` cells of context on every side) -> the whole pass's map, context
+    cropped. Not ``planar``: a view in the whole pass's layout (channels-last, before cropping), because a
+    reduction over a map (a template's channel means) adds in the order of its memory, so a compact
+    copy would round them differently. ``planar``: contiguous (B, C, H, W), each piece's crop copied
+    once into it."""
+    if planar:
+        crops = [_crop_cells(m, cells) for m in maps]
+        shape = list(crops[0].shape)
+        shape[dim] = sum(crop.shape[dim] for crop in crops)
+        whole, start = crops[0].new_empty(shape), 0
+        for crop in crops:
+            whole.narrow(dim, start, crop.shape[dim]).copy_(crop)
+            start += crop.shape[dim]
+        return whole
     if len(maps) == 1:
-        return maps[0]
+        return _crop_cells(maps[0], cells)
     if dim == 0:
-        return torch.cat(maps).contiguous(memory_format=torch.channels_last)
+        return _crop_cells(torch.cat(maps).contiguous(memory_format=torch.channels_last), cells)
     interiors = [m[..., cells:m.shape[-2] - cells, :] for m in maps]
     rows = sum(m.shape[-2] for m in interiors) + 2 * cells
     whole = torch.empty((*maps[0].shape[:2], rows, maps[0].shape[-1]), dtype=maps[0].dtype, device=maps[0].device,
@@ -268,7 +282,7 @@ def _joined(maps: list[torch.Tensor], cells: int, dim: int) -> torch.Tensor:
     for interior in interiors:
         whole[..., top:top + interior.shape[-2], :] = interior
         top += interior.shape[-2]
-    return whole
+    return _crop_cells(whole, cells)
 
 
 def _row_bands(padded: torch.Tensor, context: int, stride: int, count: int) -> list[torch.Tensor]:

@@ -397,7 +397,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         images = images.to(self.device)
         if prepared.enlarge > 1:
             images = resize_images(images, tuple(round(n * prepared.enlarge) for n in images.shape[1:3]))
-        features = self.extractor(images, prepared.taps)
+        features = self.extractor(images, prepared.taps, planar=True)
         maps = map_on_threads(lambda tap: FeatureMapNCC(*tap), zip(features, (s.centring for s in prepared.spectra)))
         return dict(zip(prepared.taps, maps))
 
