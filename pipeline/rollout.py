@@ -32,6 +32,11 @@ from tasks.visual_servo import CONTROL_FREQ, wrist_rgb
 Policy = Callable[[dict], torch.Tensor]
 
 
+STEP_FLAGS = ("relocalised", "escalated")
+"""Per-env bool obs entries of the servo env (``ServoStateWrapper``) that each episode counts over the
+observations its policy acted on (``Episode.<flag>_steps``) and ``summarize`` reports as a share of steps."""
+
+
 @dataclass
 class Episode:
     seed: int
@@ -59,6 +64,9 @@ class Episode:
     relocalised_steps: int | None = None
     """Relocalisation on (``obs["relocalised"]``): observations the policy acted on whose match was
     a relocalised place; None where it is off."""
+    escalated_steps: int | None = None
+    """A cascade matcher (``obs["escalated"]``): observations the policy acted on whose match the
+    cascade's first pass left to its second (parts, look-alikes, verification); None otherwise."""
     states: list = field(default_factory=list)
     """Servo env, every episode: the policy state s (obs["state"] row) before each action."""
     actions: list = field(default_factory=list)
@@ -75,10 +83,11 @@ class Episode:
     ``obs["extra"]["camera_mount"]`` at reset; None otherwise."""
 
     def metrics(self) -> dict:
-        relocalised = {} if self.relocalised_steps is None else dict(relocalised_steps=self.relocalised_steps)
+        flagged = {f"{flag}_steps": getattr(self, f"{flag}_steps") for flag in STEP_FLAGS
+                   if getattr(self, f"{flag}_steps") is not None}
         return dict(seed=self.seed, success=self.success, final_px_error=self.final_px_error,
                     final_height_error_cm=self.final_height_error_cm, steps_to_threshold=self.steps_to_threshold,
-                    episode_return=self.episode_return, length=self.length, **relocalised)
+                    episode_return=self.episode_return, length=self.length, **flagged)
 
 
 @dataclass
@@ -181,8 +190,9 @@ def run_episodes(env, policy: Policy, seeds: Sequence[int], on_step: Callable[[S
                 episode.states.append(obs["state"][i].cpu().numpy())
                 episode.actions.append(action[i].cpu().numpy())
                 episode.px_errors.append(float(info["px_error"][i]))
-            if "relocalised" in obs:
-                episode.relocalised_steps = (episode.relocalised_steps or 0) + bool(obs["relocalised"][i])
+            for flag in STEP_FLAGS:
+                if flag in obs:
+                    setattr(episode, f"{flag}_steps", (getattr(episode, f"{flag}_steps") or 0) + bool(obs[flag][i]))
             if i in recording:
                 _record(episode, next_obs, i)
             if step.done or (max_steps is not None and episode.length >= max_steps):
@@ -209,13 +219,16 @@ def run_episode(env, policy: Policy, seed: int, **kwargs) -> Episode:
 
 def summarize(episodes: list[Episode]) -> dict:
     """Success rate, median final pixel error, median steps to threshold, mean return and length;
-    with relocalisation on, also the share of steps whose match was relocalised and the number of
-    episodes with at least one such step."""
+    per ``STEP_FLAGS`` entry the episodes counted (relocalisation on, a cascade matcher), the share of
+    their steps it marked (``<flag>_step_share``) and the number of episodes with at least one
+    (``episodes_<flag>``)."""
     steps = [e.steps_to_threshold for e in episodes if e.steps_to_threshold is not None]
-    counted = [e for e in episodes if e.relocalised_steps is not None]
-    relocalisation = dict(relocalised_step_share=sum(e.relocalised_steps for e in counted)
-                          / max(1, sum(e.length for e in counted)),
-                          episodes_relocalised=sum(e.relocalised_steps > 0 for e in counted)) if counted else {}
+    flagged = {}
+    for flag in STEP_FLAGS:
+        counted = [(getattr(e, f"{flag}_steps"), e.length) for e in episodes if getattr(e, f"{flag}_steps") is not None]
+        if counted:
+            flagged[f"{flag}_step_share"] = sum(n for n, _ in counted) / max(1, sum(length for _, length in counted))
+            flagged[f"episodes_{flag}"] = sum(n > 0 for n, _ in counted)
     return dict(
         episodes=len(episodes),
         success_rate=float(np.mean([e.success for e in episodes])) if episodes else float("nan"),
@@ -223,7 +236,7 @@ def summarize(episodes: list[Episode]) -> dict:
         median_steps_to_threshold=float(np.median(steps)) if steps else None,
         mean_return=float(np.mean([e.episode_return for e in episodes])) if episodes else float("nan"),
         mean_length=float(np.mean([e.length for e in episodes])) if episodes else float("nan"),
-        **relocalisation,
+        **flagged,
     )
 
 

@@ -260,6 +260,27 @@ def test_a_match_that_jumps_to_a_look_alike_gives_way_to_the_place_near_the_last
         env.close()
 
 
+def test_the_servo_env_reports_which_steps_the_cascade_escalated_and_episodes_count_them():
+    """With the cascade matcher, ``obs["escalated"]`` is the first pass's verdict on that wrist image (what
+    ``stands`` finds again), and the episode counts those steps. On held-out episode 1,000,073 a look-alike
+    ties with the target on the first grid (the jump-check test above), so steps escalate."""
+    from pipeline.evaluation import make_controller
+    from pipeline.rollout import run_episode, summarize
+    from pipeline.servo_env import make_servo_env
+
+    env = make_servo_env("hncc_mobilenet_v2_halves_lookalikes_cascade", variant="realistic")
+    try:
+        obs, _ = env.reset(seed=1_000_073)
+        assert obs["escalated"].dtype == torch.bool and tuple(obs["escalated"].shape) == (1,)
+        stands = env.matcher.stands(obs["sensor_data"]["wrist"]["rgb"], env._templates)
+        assert obs["escalated"].tolist() == (~stands).tolist()
+        episode = run_episode(env, make_controller("ibvs", env), 1_000_073, max_steps=16)
+        assert 1 <= episode.escalated_steps <= episode.length
+        assert summarize([episode])["escalated_step_share"] == pytest.approx(episode.escalated_steps / episode.length)
+    finally:
+        env.close()
+
+
 def test_the_servo_env_gives_a_context_matcher_the_goal_image_and_its_look_alikes_find_the_target():
     """The same episode, 1,000,007, relocalisation off: prepared in its goal image, the look-alikes
     matcher explains away the object that hncc takes and finds the target on the first frame."""
@@ -356,12 +377,17 @@ def test_a_failed_episode_replays_step_for_step_with_its_images_and_its_lost_ste
     assert not replays(episode, shorter)
 
 
-def test_summaries_count_relocalised_steps_only_where_relocalisation_ran():
+def test_summaries_count_flagged_steps_only_where_they_were_reported():
+    """Relocalised and escalated steps (``rollout.STEP_FLAGS``) are counted apart, each only over the
+    episodes whose observations carried it."""
     from pipeline.rollout import Episode, summarize
 
-    on = [Episode(seed=0, length=10, relocalised_steps=4), Episode(seed=1, length=30, relocalised_steps=0)]
+    on = [Episode(seed=0, length=10, relocalised_steps=4, escalated_steps=10),
+          Episode(seed=1, length=30, relocalised_steps=0, escalated_steps=5), Episode(seed=2, length=60)]
     summary = summarize(on)
     assert summary["relocalised_step_share"] == pytest.approx(0.1) and summary["episodes_relocalised"] == 1
-    assert on[0].metrics()["relocalised_steps"] == 4
+    assert summary["escalated_step_share"] == pytest.approx(15 / 40) and summary["episodes_escalated"] == 2
+    assert on[0].metrics()["relocalised_steps"] == 4 and on[1].metrics()["escalated_steps"] == 5
     off = [Episode(seed=0, length=10)]
-    assert "relocalised_step_share" not in summarize(off) and "relocalised_steps" not in off[0].metrics()
+    assert not {"relocalised_step_share", "escalated_step_share"} & set(summarize(off))
+    assert not {"relocalised_steps", "escalated_steps"} & set(off[0].metrics())

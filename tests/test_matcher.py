@@ -658,7 +658,7 @@ def test_cascade_keeps_the_whole_template_s_clear_match_and_escalates_a_near_tie
     """Where the whole template's runner-up place scores at most ``cascade`` of its best, the cascade's match
     is hncc's unverified one, bit for bit; where a half-hidden target and a blurred look-alike tie, the frame
     goes on to the halves (no picture here, so no look-alikes) and finds the target. A batch mixing both
-    decides each image as alone; explanations say which pass decided."""
+    decides each image as alone; explanations and ``last_escalated`` say which pass decided."""
     from pipeline.perception import matcher_settings
 
     cascade = make_matcher("hncc_mobilenet_v2_halves_lookalikes_cascade")
@@ -681,6 +681,9 @@ def test_cascade_keeps_the_whole_template_s_clear_match_and_escalates_a_near_tie
     assert np.hypot(x - 166, y - 186) < 4
     both = cascade.match_with_scale(images, cascade.prepare(templates))
     torch.testing.assert_close(both, torch.cat([stood, escalated]), atol=1e-4, rtol=0)
+    assert cascade.last_escalated.tolist() == [False, True]  # what the servo state reports per step
+    cascade.match_with_places(images[:1], cascade.prepare(templates[:1]), 3)
+    assert cascade.last_escalated.tolist() == [False] and hncc.last_escalated is None
     explanations = [cascade.explain(images[i:i + 1], cascade.prepare(templates[i:i + 1])) for i in range(2)]
     assert [e.escalated for e in explanations] == [False, True]
     assert cascade.stands(images, cascade.prepare(templates)).tolist() == [True, False]

@@ -282,6 +282,10 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         if cascade is not None and parts == "whole" and look_alikes is None:
             raise ValueError("a cascade escalates to the template's halves or its look-alikes; this matcher has neither")
         self.cascade = cascade
+        self.last_escalated: torch.Tensor | None = None
+        """With a cascade: (B,) bool, the images of the last match call (``match_with_places``, which every
+        match goes through) that its whole template's pass left to the second pass; None before the first
+        call and without a cascade."""
         self.name = name or f"hncc_{backbone.name.split('{')[0]}"
 
     @torch.inference_mode()
@@ -434,7 +438,10 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         images, prepared = self.checked_inputs(images, templates)
         matches = torch.empty(len(images), 4, device=self.device)
         places: list[torch.Tensor | None] = [None] * len(images)
-        for fused, stride, stage, decides in self._stages(self._feature_maps(images, prepared), prepared):
+        stages = self._stages(self._feature_maps(images, prepared), prepared)
+        if self.cascade is not None:
+            self.last_escalated = ~stages[0].decides
+        for fused, stride, stage, decides in stages:
             stage_matches = self._best_of_scales(self._peaks(fused, stride, stage))
             if stage is prepared and self.verification is not None:
                 for b, ambiguous in enumerate(self._ambiguous_places(fused, stride, prepared)):

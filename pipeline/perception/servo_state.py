@@ -37,7 +37,9 @@ nearest the last match (within that distance) is kept unless the jump registers 
 better, so two places that score alike cannot take turns (a look-alike that won every other step
 held IBVS in a two-step cycle on held-out episode 1,000,073; docs/design.md, "Relocalisation").
 With it on, ``obs["relocalised"]`` (num_envs,) bool marks the envs whose match this observation
-was replaced.
+was replaced. With a cascade matcher (``*_cascade``), ``obs["escalated"]`` (num_envs,) bool marks the
+envs whose match the cascade's first pass did not decide (``HierarchicalNCCMatcher.last_escalated``):
+the steps that paid for its second pass.
 
 **History** (``history=k``, default 0): ``obs["state"]`` stacks the last k+1 per-step states, oldest
 first, s(t-k), ..., s(t-1), s(t) (so the current one, with a(t-1) last, stays at the end); right after
@@ -174,6 +176,8 @@ class ServoStateWrapper(gym.Wrapper):
         problem = scale_matcher_problem(self.action_dim, self.matcher.name, self.matcher.estimates_scale)
         if problem:
             raise ValueError(problem)
+        self.reports_escalation = getattr(self.matcher, "cascade", None) is not None
+        """Whether the obs carries ``escalated`` (module docstring)."""
         low = np.array([-2.0, -2.0, -1.0] + [-1.0] * self.with_scale + [-1.0] * self.action_dim, dtype=np.float32)
         low = np.tile(low, history + 1)
         self.single_state_space = gym.spaces.Box(low, -low, dtype=np.float32)
@@ -184,6 +188,7 @@ class ServoStateWrapper(gym.Wrapper):
             "state": gym.spaces.Box(np.tile(low, (self.num_envs, 1)), np.tile(-low, (self.num_envs, 1)), dtype=np.float32),
             "matched_px": gym.spaces.Box(-np.inf, np.inf, (self.num_envs, 2), dtype=np.float32),
             **({"relocalised": gym.spaces.MultiBinary(self.num_envs)} if relocalise else {}),
+            **({"escalated": gym.spaces.MultiBinary(self.num_envs)} if self.reports_escalation else {}),
         })
         self._templates = None
         self.desired_feature = torch.zeros(self.num_envs, 2, device=self.device)
@@ -255,6 +260,8 @@ class ServoStateWrapper(gym.Wrapper):
             match = match.to(self.device)
         else:
             match = self._match(wrist)
+        if self.reports_escalation:
+            obs["escalated"] = self.matcher.last_escalated.to(self.device)
         registered = None
         if self.registration is not None:
             registered, registration_score = self.registration.log_scale(wrist, self._goals, match[:, :2],
