@@ -76,6 +76,9 @@ class MatchingArgs:
     """Torch device of the CNN matchers."""
     hncc_scales: tuple[float, ...] | None = None
     """Template scales of the hncc_* matchers (default: theirs; 1.0 = no scale search)."""
+    hncc_weights: tuple[float, ...] | None = None
+    """Fusion weight per tap of the hncc_* matchers, e.g. 1 2 0 (default: theirs); a weight of 0 leaves
+    that tap out, and the backbone pass stops before it (one scale without block 7: docs/design.md, stop 37)."""
     hncc_verify: bool = True
     """Let the hncc_* matchers verify ambiguous peaks at twice the resolution (``Verification``);
     --no-hncc-verify matches once, on the first grid only."""
@@ -109,6 +112,8 @@ def build_matcher(name: str, args, skipped: dict) -> TemplateMatcher | None:
     kwargs = dict(device=args.device) if name.startswith(DEEP_PREFIXES) else {}
     if name.startswith("hncc_") and args.hncc_scales:
         kwargs["scales"] = tuple(args.hncc_scales)
+    if name.startswith("hncc_") and args.hncc_weights:
+        kwargs["weights"] = tuple(args.hncc_weights)
     if name.startswith("hncc_") and not args.hncc_verify:
         kwargs["verification"] = None
     try:
@@ -117,6 +122,8 @@ def build_matcher(name: str, args, skipped: dict) -> TemplateMatcher | None:
         skipped[name] = str(error)
         print(f"skipping {name}: {error}", file=sys.stderr)
         return None
+    except ValueError as error:  # e.g. --hncc-weights of the wrong length
+        sys.exit(f"benchmark_matching: {name}: {error}")
 
 
 def host_record(config: dict) -> dict:

@@ -696,8 +696,25 @@ def test_cascade_keeps_the_whole_template_s_clear_match_and_escalates_a_near_tie
         HierarchicalNCCMatcher(parts="halves", cascade=1.5)
 
 
+def test_a_zero_weight_leaves_its_tap_out_and_the_pass_stops_before_it(hncc):
+    """hncc at one scale with block 7's weight 0 matches as a matcher built on blocks 1 and 4 alone, to the
+    bit, and its backbone pass runs only up to block 4's expansion (``--hncc-weights 1 2 0``)."""
+    three = HierarchicalNCCMatcher(hncc.extractor, (1.0, 2.0, 0.0), hncc.centrings, scales=(1.0,), verification=None)
+    two = HierarchicalNCCMatcher(MultiTapExtractor.from_torchvision("mobilenet_v2", ("1", "4.conv.0")), (1.0, 2.0),
+                                 hncc.centrings[:2], scales=(1.0,), verification=None)
+    image = textured_scene(4)
+    template = torch.from_numpy(image[101:133, 150:182].copy())[None]
+    prepared = three.prepare(template)
+    assert prepared.taps == (0, 1)
+    three.extractor._graphs.clear()
+    matched = three.match_with_scale(torch.from_numpy(image)[None], prepared)
+    assert list(three.extractor._graphs) == [("1", "4.conv.0")]
+    torch.testing.assert_close(matched, two.match_with_scale(torch.from_numpy(image)[None], two.prepare(template)),
+                               atol=0, rtol=0)
+
+
 def test_hncc_refuses_bad_settings():
-    with pytest.raises(ValueError, match="one non-negative weight per tap"):
+    with pytest.raises(ValueError, match=r"one non-negative weight per tap \(0\)"):
         HierarchicalNCCMatcher(MultiTapExtractor(torchvision.models.mobilenet_v2().features, ("0",), (0,) * 3,
                                                  (1,) * 3), weights=(1.0, 1.0))
     with pytest.raises(ValueError, match="no tap hierarchy"):

@@ -247,3 +247,7 @@ def test_the_pairs_benchmark_explains_each_hierarchical_method_on_its_pairs(tmp_
     assert iou[0] > 0.5 >= iou[1]
     assert (tmp_path / "out" / "explained_hncc_mobilenet_v2.png").stat().st_size > 0
     assert not (tmp_path / "out" / "explained_pixel_ncc.png").exists()
+    wrong = subprocess.run([sys.executable, str(script), "--pairs", str(pairs), "--methods", "hncc_mobilenet_v2",
+                            "--hncc-weights", "1", "2", "--out", str(tmp_path / "wrong")], capture_output=True, text=True)
+    assert wrong.returncode == 1 and "Traceback" not in wrong.stderr
+    assert "hncc_mobilenet_v2: need one non-negative weight per tap (1, 4.conv.0, 7.conv.0), got (1.0, 2.0)" in wrong.stderr

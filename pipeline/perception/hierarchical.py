@@ -252,9 +252,11 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         weights = tuple(weights or (1.0,) * len(backbone.taps))
         centrings = tuple(centrings or ("window",) * len(backbone.taps))
         if len(weights) != len(backbone.taps) or min(weights) < 0 or sum(weights) <= 0:
-            raise ValueError(f"need one non-negative weight per tap ({len(backbone.taps)}), got {weights}")
+            raise ValueError(f"need one non-negative weight per tap ({', '.join(t.module for t in backbone.taps)}), "
+                             f"got {weights}")
         if len(centrings) != len(backbone.taps) or not set(centrings) <= set(CENTRINGS):
-            raise ValueError(f"need one centring per tap ({len(backbone.taps)}) from {CENTRINGS}, got {centrings}")
+            raise ValueError(f"need one centring per tap ({', '.join(t.module for t in backbone.taps)}) from {CENTRINGS}, "
+                             f"got {centrings}")
         self.centrings = centrings
         if parts not in PARTS:
             raise ValueError(f"parts must be one of {PARTS}, got {parts!r}")
