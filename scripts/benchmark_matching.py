@@ -20,8 +20,8 @@ last line {"methods": {NAME: {"auc": ..., "hit_rate": ..., "ms_per_match": ...}}
 
 Times depend on what else the host runs (the same match took 17-28 ms within one hour here): each
 method also gets ``ms_vs_pixel_ncc``, its median over pixel NCC's in the same run, when pixel_ncc is
-among the methods, and ``host`` records the OpenMP wait policy, the threads and the 1-minute load
-average at the start and the end.
+among the methods, and ``host`` records the OpenMP wait policy, the threads, the 1-minute load
+average at the start and the end, and the run's peak resident memory (GB).
 """
 
 import os
@@ -32,6 +32,7 @@ import _runtime_env  # noqa: F401,E402  (before torch)
 
 import json  # noqa: E402
 import platform  # noqa: E402
+import resource  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
@@ -128,9 +129,12 @@ def build_matcher(name: str, args, skipped: dict) -> TemplateMatcher | None:
 
 def host_record(config: dict) -> dict:
     """What makes ms from two runs incomparable: OpenMP's wait policy, threads, and the 1-minute load
-    average when the run started and now (docs/design.md: the same match took 17-28 ms in one hour)."""
+    average when the run started and now (docs/design.md: the same match took 17-28 ms in one hour);
+    and the run's peak resident memory, GB (KTM's smallest templates are enlarged 5x with their images:
+    12 GB with the halves' matchers, docs/design.md, stop 38)."""
     return dict(omp_wait_policy=config["omp_wait_policy"], threads=config["threads"],
-                load_1min_start=config["load_1min"], load_1min_end=round(os.getloadavg()[0], 2))
+                load_1min_start=config["load_1min"], load_1min_end=round(os.getloadavg()[0], 2),
+                peak_rss_gb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2))
 
 
 def with_ratio_to_pixel_ncc(methods: dict) -> dict:
@@ -149,7 +153,8 @@ def slow_on_pairs_note(matcher: TemplateMatcher) -> str | None:
     if not isinstance(matcher, HierarchicalNCCMatcher) or not matcher.estimates_scale or matcher.verification is None:
         return None
     cost = ("scores four halves of every template: on the KTM photographs that took 8-25 s per pair at 1 thread on "
-            "a busy host (the 200 pairs an hour or more)" if matcher.parts == "halves" else
+            "a busy host (the 200 pairs 40 min to over an hour), and up to 12 GB of memory on the smallest templates, "
+            "which are enlarged 5x with their images" if matcher.parts == "halves" else
             "on the KTM photographs that took a median 2.2 s per pair at 1 thread (the 200 pairs about 12 min)")
     return (f"note: {matcher.name} searches {len(matcher.scales)} scales and verifies ambiguous peaks, and {cost}; "
             "--hncc-scales 1.0 --no-hncc-verify took 0.46 s for the whole template, and scored higher there for hncc "

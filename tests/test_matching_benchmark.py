@@ -107,6 +107,46 @@ def test_bad_pair_folders_say_what_is_wrong(tmp_path, problem, words):
         load_pairs(tmp_path / "nowhere")
 
 
+def test_each_pair_s_prepared_template_is_freed_before_the_next_is_made(tmp_path):
+    """KTM's smallest templates are enlarged 5x with their images, and their spectra took up to 8 GB: two
+    pairs' prepared templates alive at once took the pair benchmark's peak from 12 to 16 GB (stop 38)."""
+    import gc
+    import weakref
+
+    from pipeline.perception import make_matcher
+    from pipeline.perception.real_pairs import run_on_pairs
+
+    for number in (1, 2, 3):
+        write_pair(tmp_path, number, [(1, 1), (2, 2)], [(10, 8, 16, 12), (14, 10, 16, 12)])
+
+    class Held:  # weakref-able, as the hncc matchers' PreparedTemplates are
+        def __init__(self, value):
+            self.value = value
+
+    class Watched(type(make_matcher("pixel_ncc"))):
+        """pixel NCC that records, at each prepare, whether the previous pair's prepared template still lives."""
+        earlier, alive = None, []
+
+        def prepare(self, templates):
+            self.alive.append(self.earlier is not None and self.earlier() is not None)
+            prepared = Held(super().prepare(templates))
+            self.earlier = weakref.ref(prepared)
+            return prepared
+
+        def template_shape(self, prepared):
+            return super().template_shape(prepared.value)
+
+        def match_prepared(self, images, prepared):
+            return super().match_prepared(images, prepared.value)
+
+    gc.disable()  # only reference counting may free them, as in a run
+    try:
+        result = run_on_pairs(Watched(), load_pairs(tmp_path))
+    finally:
+        gc.enable()
+    assert Watched.alive == [False, False, False] and len(result["iou"]) == 3
+
+
 def test_iou_and_success_auc():
     boxes = np.array([[10.0, 10, 20, 10]] * 3)
     centres = np.array([[20.0, 15], [30.0, 15], [np.nan, np.nan]])  # exact, half a width off (on the edge), lost
@@ -136,8 +176,9 @@ def test_the_benchmark_s_last_line_carries_the_host_and_the_ratio_to_pixel_ncc(t
                            "--threads", "1", "--out", str(tmp_path / "out")], capture_output=True, text=True,
                           check=True)
     last = json.loads(done.stdout.strip().splitlines()[-1])
-    assert set(last["host"]) == {"omp_wait_policy", "threads", "load_1min_start", "load_1min_end"}
+    assert set(last["host"]) == {"omp_wait_policy", "threads", "load_1min_start", "load_1min_end", "peak_rss_gb"}
     assert last["host"]["omp_wait_policy"] == "PASSIVE" and last["host"]["threads"] == 1
+    assert 0.1 < last["host"]["peak_rss_gb"] < 100  # torch alone is a few hundred MB; GB, not kB
     assert last["methods"]["pixel_ncc"]["ms_vs_pixel_ncc"] == 1.0
     ratio = last["methods"]["orb"]["ms_per_match"] / last["methods"]["pixel_ncc"]["ms_per_match"]
     assert last["methods"]["orb"]["ms_vs_pixel_ncc"] == pytest.approx(ratio, abs=0.01)

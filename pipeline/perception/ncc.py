@@ -146,10 +146,13 @@ class TemplateSpectra:
         first: (H * (W // 2 + 1), B, sizes, C) contiguous, so each frequency's templates are one
         (sizes, C) matrix. A channel-summed elementwise product instead wrote a (sizes, B, C, H, W // 2 + 1)
         temporary per image: freshly allocated memory at 2-3 GB/s here, 1.6x slower per match."""
-        if size not in self._spectra:
-            spectra = torch.stack([torch.fft.rfft2(v, s=size) for v in self.values])  # (sizes, B, C, H, W')
-            sizes, count, channels = spectra.shape[:3]
-            self._spectra[size] = spectra.conj().permute(3, 4, 1, 0, 2).reshape(-1, count, sizes, channels).contiguous()
+        if size not in self._spectra:  # filled one size at a time: the whole spectra once in memory, not thrice
+            channels = self.values[0].shape[1]
+            spectra = torch.empty(size[0], size[1] // 2 + 1, self.count, len(self.values), channels,
+                                  dtype=torch.complex64, device=self.values[0].device)
+            for k, v in enumerate(self.values):
+                spectra[:, :, :, k] = torch.fft.rfft2(v, s=size).conj().permute(2, 3, 0, 1)
+            self._spectra[size] = spectra.view(-1, self.count, len(self.values), channels)
         return self._spectra[size]
 
 

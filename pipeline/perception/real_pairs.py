@@ -126,16 +126,22 @@ def score_matches(centres: np.ndarray, pairs: list[ImagePair]) -> dict:
 
 def run_on_pairs(matcher: TemplateMatcher, pairs: list[ImagePair]) -> dict:
     """Match every pair (template prepared beforehand, in its picture, one match at batch 1, timed) and score it."""
-    centres, seconds = [], []
-    for pair in tqdm(pairs, desc=matcher.name, unit="pair", leave=False):
-        prepared = matcher.prepare_in_context(torch.from_numpy(pair.template())[None], pair.template_context())
-        image = torch.from_numpy(pair.search_image)[None]
-        start = time.perf_counter()
-        centres.append(matcher.match_batch(image, prepared)[0, :2].numpy())
-        seconds.append(time.perf_counter() - start)
+    centres, seconds = zip(*(_timed_match(matcher, pair) for pair in tqdm(pairs, desc=matcher.name, unit="pair",
+                                                                           leave=False)))
     result = score_matches(np.stack(centres).astype(np.float64), pairs)
     result["ms_per_match"] = float(np.median(seconds) * 1e3)
     return result
+
+
+def _timed_match(matcher: TemplateMatcher, pair: ImagePair) -> tuple[np.ndarray, float]:
+    """One pair's match (x, y) px and its seconds, the template prepared beforehand (untimed). The prepared
+    template dies on return, before the next pair's is made: a small template is enlarged with its images
+    (``min_template_side``), and its spectra at the enlarged maps' size took up to 8 GB on KTM."""
+    prepared = matcher.prepare_in_context(torch.from_numpy(pair.template())[None], pair.template_context())
+    image = torch.from_numpy(pair.search_image)[None]
+    start = time.perf_counter()
+    centre = matcher.match_batch(image, prepared)[0, :2].numpy()
+    return centre, time.perf_counter() - start
 
 
 def explained_pairs(matcher, pairs: list[ImagePair], iou: np.ndarray, path: Path, n_rows: int = 6) -> None:
