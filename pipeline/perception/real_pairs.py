@@ -133,11 +133,17 @@ def run_on_pairs(matcher: TemplateMatcher, pairs: list[ImagePair]) -> dict:
     return result
 
 
+def _prepared_template(matcher: TemplateMatcher, pair: ImagePair):
+    """``pair``'s template prepared by ``matcher`` in its picture. Callers keep it only while they match
+    that pair: a small template is enlarged with its images (``min_template_side``), and its spectra at
+    the enlarged maps' size took about 9 GB on KTM's smallest."""
+    return matcher.prepare_in_context(torch.from_numpy(pair.template())[None], pair.template_context())
+
+
 def _timed_match(matcher: TemplateMatcher, pair: ImagePair) -> tuple[np.ndarray, float]:
-    """One pair's match (x, y) px and its seconds, the template prepared beforehand (untimed). The prepared
-    template dies on return, before the next pair's is made: a small template is enlarged with its images
-    (``min_template_side``), and its spectra at the enlarged maps' size took up to 8 GB on KTM."""
-    prepared = matcher.prepare_in_context(torch.from_numpy(pair.template())[None], pair.template_context())
+    """One pair's match (x, y) px and its seconds, the template prepared beforehand (untimed); the prepared
+    template dies on return, before the next pair's is made."""
+    prepared = _prepared_template(matcher, pair)
     image = torch.from_numpy(pair.search_image)[None]
     start = time.perf_counter()
     centre = matcher.match_batch(image, prepared)[0, :2].numpy()
@@ -153,18 +159,21 @@ def explained_pairs(matcher, pairs: list[ImagePair], iou: np.ndarray, path: Path
     from pipeline.viz import save_match_explanations
 
     hits = iou > 0.5
-    rows = []
-    for index in tqdm(example_rows(hits, n_rows), desc=f"explaining {matcher.name}", unit="pair", leave=False):
-        pair = pairs[index]
-        prepared = matcher.prepare_in_context(torch.from_numpy(pair.template())[None], pair.template_context())
-        x, y, w, h = pair.true_box
-        centre = (x + w / 2, y + h / 2)
-        rows.append(dict(goal_image=pair.template_image, template_box=pair.cut_box(), image=pair.search_image,
-                         explanation=matcher.explain(torch.from_numpy(pair.search_image)[None], prepared,
-                                                     target_px=centre),
-                         true_px=centre,
-                         label=f"{pair.name}: IoU {iou[index]:.2f}, {'hit' if hits[index] else 'miss'},"))
+    rows = [_explained_row(matcher, pairs[index], iou[index])
+            for index in tqdm(example_rows(hits, n_rows), desc=f"explaining {matcher.name}", unit="pair", leave=False)]
     save_match_explanations(path, rows, title=matcher.name)
+
+
+def _explained_row(matcher, pair: ImagePair, iou: float) -> dict:
+    """One row of ``explained_pairs`` (``viz.save_match_explanations``' fields); the prepared template dies
+    on return, as in ``_timed_match``."""
+    x, y, w, h = pair.true_box
+    centre = (x + w / 2, y + h / 2)
+    explanation = matcher.explain(torch.from_numpy(pair.search_image)[None], _prepared_template(matcher, pair),
+                                  target_px=centre)
+    return dict(goal_image=pair.template_image, template_box=pair.cut_box(), image=pair.search_image,
+                explanation=explanation, true_px=centre,
+                label=f"{pair.name}: IoU {iou:.2f}, {'hit' if iou > 0.5 else 'miss'},")
 
 
 def success_plot(curves: dict[str, list[float]], path: Path, n_pairs: int) -> None:
