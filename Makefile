@@ -22,4 +22,4 @@ demo: setup
 	$(PY) scripts/demo.py --out reports/demo
 
 bench: setup
-	$(PY) scripts/bench_env.py
+	$(PY) scripts/bench/bench_env.py

@@ -76,7 +76,7 @@ fi
 
 # 3. FFmpeg libraries for torchcodec ----------------------------------------------------------
 # lerobot decodes dataset videos with torchcodec when it loads (3x PyAV's speed on our demos,
-# scripts/bench_video_decode.py); it needs the system FFmpeg. Without it lerobot uses PyAV.
+# scripts/bench/bench_video_decode.py); it needs the system FFmpeg. Without it lerobot uses PyAV.
 step="installing FFmpeg for torchcodec"; fix="apt-get install -y --no-install-recommends ffmpeg"
 if "$PY" -c 'import torchcodec.decoders' >/dev/null 2>&1; then
   say "torchcodec loads (system FFmpeg present)"

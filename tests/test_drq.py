@@ -186,7 +186,7 @@ def test_ablation_summaries_first_80pct_and_the_interval_over_seeds_and_episodes
     import sys
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts" / "bench"))
     from ablate_perception import bootstrap_ci, first_at_least
 
     assert first_at_least([0, 10, 20, 30], [0.1, 0.75, 0.8, 0.95]) == 20
@@ -202,7 +202,7 @@ def test_ablation_only_seeds_runs_those_seeds_and_leaves_the_report_to_the_full_
     import sys
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts" / "bench"))
     import ablate_perception
 
     calls = []

@@ -1,7 +1,7 @@
 """Crash safety end to end (small): collect_demos.py killed with SIGKILL at seeded moments, fresh and
 resumed, and a --resume that fills a small tmpfs (skipped where one cannot be mounted).
 
-The 30-kill benchmark is ``python scripts/bench_fault_injection.py``; this runs the same code with 2 kills."""
+The 30-kill benchmark is ``python scripts/bench/bench_fault_injection.py``; this runs the same code with 2 kills."""
 
 import sys
 from pathlib import Path
@@ -10,6 +10,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
+sys.path.insert(0, str(REPO / "scripts" / "bench"))
 import bench_fault_injection  # noqa: E402
 
 

@@ -11,7 +11,7 @@ import torch
 
 from pipeline.perception.goal_registration import GoalRegistration
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts" / "bench"))
 
 
 def textured_goal(seed: int = 0) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Benchmark UR5eVisualServo-v1 on the CPU backend: steps/s with the 256x256 wrist camera
 rendered every step (random actions), reset time, and where a step's time goes.
 
-    python scripts/bench_env.py [--variant default realistic]
+    python scripts/bench/bench_env.py [--variant default realistic]
 
 Every variant named is measured in the same run, one after the other (compare variants only
 within a run). With several variants, ``paired`` then times them again with all envs alive and
@@ -18,6 +18,7 @@ import json
 import time
 from dataclasses import dataclass
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401  (before torch)
 
 import gymnasium as gym  # noqa: E402

@@ -1,6 +1,6 @@
 """What parallel envs buy on this machine: collection and online training at several --num-envs.
 
-    python scripts/bench_parallel.py --collect-episodes 20 --online-episodes 100 --num-envs 1 2
+    python scripts/bench/bench_parallel.py --collect-episodes 20 --online-episodes 100 --num-envs 1 2
 
 In one run, for each N: ``collect_demos.py --num-envs N`` (DART noise 0.3, the same seeds, so
 the datasets must be identical: checked on the parquet data) and a BC-warm-started
@@ -17,9 +17,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401  (before torch)
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import collect_demos  # noqa: E402
 import torch  # noqa: E402

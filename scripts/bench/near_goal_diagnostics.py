@@ -1,6 +1,6 @@
 """Where a trained agent's final pixel error comes from: its policy and critic near the goal.
 
-    .venv/bin/python scripts/near_goal_diagnostics.py --demos datasets/ur5e_servo_demos \
+    .venv/bin/python scripts/bench/near_goal_diagnostics.py --demos datasets/ur5e_servo_demos \
         --checkpoint bc=runs/warm_seed0/agent_bc.pt sac=runs/warm_seed0/agent.pt
 
 Reads the demo states (the mink expert's episodes, DART noise) and, per checkpoint, on the demo
@@ -31,6 +31,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401,E402  (before torch)
 
 import numpy as np  # noqa: E402

@@ -1,6 +1,6 @@
 """Decode speed of a demo dataset's wrist video through lerobot with each video backend.
 
-    python scripts/bench_video_decode.py --root datasets/ur5e_servo_demos [--frames 200]
+    python scripts/bench/bench_video_decode.py --root datasets/ur5e_servo_demos [--frames 200]
 
 Reads the same frames (``LeRobotDataset.__getitem__``, which decodes the video frame at each
 timestamp) with ``torchcodec`` (needs the system FFmpeg libraries that ``make setup`` installs)
@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401  (before torch)
 
 import numpy as np  # noqa: E402

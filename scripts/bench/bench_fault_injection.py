@@ -1,7 +1,7 @@
 """Fault injection for crash-safe collection: seeded SIGKILLs of collect_demos.py, and a full disk.
 
-    python scripts/bench_fault_injection.py --kills 30        # the benchmark (tens of minutes)
-    python scripts/bench_fault_injection.py --kills 2 --episodes 3
+    python scripts/bench/bench_fault_injection.py --kills 30        # the benchmark (tens of minutes)
+    python scripts/bench/bench_fault_injection.py --kills 2 --episodes 3
 
 A clean collection of ``--episodes`` episodes is the reference. Then, chain after chain, a fresh
 collection into a new root is killed (SIGKILL) at a moment drawn from a seeded generator (after
@@ -36,12 +36,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401,E402  (before torch)
 
 import numpy as np  # noqa: E402
 import tyro  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 POLL_S = 0.02
 
 

@@ -1,9 +1,9 @@
 """Behaviour cloning of the expert's demos with several history lengths k, on the same episodes.
 
     python scripts/collect_demos.py --variant uncalibrated --history 6 --noise 0.3 --episodes 50 --root D
-    python scripts/history_bc.py --demos D --histories 0 1 3 6 --episodes 50 --out reports/history_bc
-    python scripts/history_bc.py --demos D --histories 1 2 4 --mount-rotation-augment   # psi-augmented BC
-    python scripts/history_bc.py --demos D --histories 1 2 4 --holdout 0.2 --episodes 0  # offline fit only
+    python scripts/bench/history_bc.py --demos D --histories 0 1 3 6 --episodes 50 --out reports/history_bc
+    python scripts/bench/history_bc.py --demos D --histories 1 2 4 --mount-rotation-augment   # psi-augmented BC
+    python scripts/bench/history_bc.py --demos D --histories 1 2 4 --holdout 0.2 --episodes 0  # offline fit only
 
 The demos must have been recorded with a history >= max(k); for each k the policy state is the last
 k + 1 per-step states of the recorded one (``demo_buffer(history=k)``), so every k sees the same
@@ -18,6 +18,7 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401,E402  (before torch)
 
 import torch  # noqa: E402

@@ -1,8 +1,8 @@
 """The paper's third claim, measured: SAC on the matcher state against end-to-end pixel SAC.
 
-    python scripts/ablate_perception.py --seeds 3 --online-episodes 100 --out runs/ablate_perception
-    python scripts/ablate_perception.py --seeds 1 --online-episodes 30 --eval-every 10 --eval-episodes 10
-    python scripts/ablate_perception.py --seeds 3 --only-seeds 2 ...   # one seed in another process, then rerun
+    python scripts/bench/ablate_perception.py --seeds 3 --online-episodes 100 --out runs/ablate_perception
+    python scripts/bench/ablate_perception.py --seeds 1 --online-episodes 30 --eval-every 10 --eval-episodes 10
+    python scripts/bench/ablate_perception.py --seeds 3 --only-seeds 2 ...   # one seed in another process, then rerun
 
 Trains, from scratch, at the same online-episode budget and with the same seeds, per seed:
 (a) ``state``: SAC on the matcher state s(t) = (e_x, e_y, gamma, a(t-1)) (``train_sac.py``'s run);
@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401,E402  (before torch)
 
 import numpy as np  # noqa: E402

@@ -1,6 +1,6 @@
 """Time ``DemoWriter.end_episode`` (save, commit) on synthetic 20-frame episodes, without a simulator.
 
-    PYTHONPATH=. python scripts/bench_writer.py --root /tmp/bench_writer --episodes 8
+    PYTHONPATH=. python scripts/bench/bench_writer.py --root /tmp/bench_writer --episodes 8
 
 Compare two source trees by running it with each on ``PYTHONPATH`` at the same time (the commit's
 cost is a ratio, not an absolute). Last printed line: one JSON object (seconds per ``end_episode``).
@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401,E402  (before torch)
 
 import numpy as np  # noqa: E402

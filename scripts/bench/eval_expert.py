@@ -1,7 +1,7 @@
 """Measure the mink expert on seeded UR5eVisualServo-v1 episodes (the raw task: no matcher).
 
-    python scripts/eval_expert.py --episodes 200 [--variant realistic] [--control-mode pd_tool_vel_z] [--noise 0.0]
-    python scripts/eval_expert.py --variant uncalibrated --probe-steps 2     # the expert that probes first
+    python scripts/bench/eval_expert.py --episodes 200 [--variant realistic] [--control-mode pd_tool_vel_z] [--noise 0.0]
+    python scripts/bench/eval_expert.py --variant uncalibrated --probe-steps 2     # the expert that probes first
 
 Prints the success rate, the median final pixel error, the median final |height error| and the
 median first step at which the task's goal condition (``within_threshold``: true error below
@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass
 from typing import Literal
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401  (before torch)
 
 import gymnasium as gym  # noqa: E402

@@ -1,6 +1,6 @@
 """Cost of the pixel agent against the matcher-state agent, in one process, interleaved.
 
-    python scripts/bench_pixels.py --image-sizes 64 84 --rounds 5 --updates 10 --threads 1
+    python scripts/bench/bench_pixels.py --image-sizes 64 84 --rounds 5 --updates 10 --threads 1
 
 Per learner, ms per ``update()`` (median over rounds; the learners take turns each round so that
 load from other processes hits them alike): the state agent at the project's defaults (UTD 4,
@@ -17,6 +17,7 @@ import statistics
 import time
 from dataclasses import dataclass
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401  (before torch)
 
 import torch  # noqa: E402

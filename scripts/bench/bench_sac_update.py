@@ -1,11 +1,12 @@
 """Time one SAC update (batch 256, UTD 1, state-only input) for lerobot 0.6's SAC stack and ours.
 
-    python scripts/bench_sac_update.py --updates 100 --threads 1
+    python scripts/bench/bench_sac_update.py --updates 100 --threads 1
 """
 
 import time
 from dataclasses import dataclass
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401  (before torch)
 
 import torch  # noqa: E402

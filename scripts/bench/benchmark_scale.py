@@ -1,6 +1,6 @@
 """Benchmark the 3-axis state's scale error e_s against the camera height (realistic scenes).
 
-    python scripts/benchmark_scale.py [--scenes 60] [--out reports/scale]
+    python scripts/bench/benchmark_scale.py [--scenes 60] [--out reports/scale]
 
 For each scene (seeds from --seed) the wrist camera looks down from the goal's xy at heights
 around the goal height (``--offsets-cm``), under the episode's randomised lighting and with its
@@ -25,6 +25,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401  (before torch)
 
 import gymnasium as gym  # noqa: E402

@@ -1,6 +1,6 @@
 """Collection through Ray against local worker processes, and how fast the driver can write.
 
-    python scripts/bench_ray.py --episodes 20 --workers 2
+    python scripts/bench/bench_ray.py --episodes 20 --workers 2
 
 In one run: ``collect_demos.py --num-envs W`` (local worker processes) and ``collect_demos.py
 --ray --num-envs W`` (a local Ray instance with W actors), the same seeds, episodes/min of each
@@ -18,9 +18,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import _paths  # noqa: F401,E402  (scripts/ on sys.path)
 import _runtime_env  # noqa: F401  (before torch)
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import collect_demos  # noqa: E402
 import tyro  # noqa: E402
