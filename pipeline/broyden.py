@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from pipeline.perception.servo_state import current_step_state, state_layout
+from pipeline.servo_state import current_step_state, state_layout
 
 
 class BroydenJacobian:

@@ -17,11 +17,14 @@ functions. The design (docs/design.md, "Ray"):
   writes them under ``<out>/<run name>/``; the demo dataset travels to the tasks as an object.
 """
 
+import dataclasses
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from pipeline.rollout import Episode
+import torch
+
+from pipeline.rollout import Episode, run_episode
 
 IN_FLIGHT_PER_WORKER = 2
 """Seeds queued per worker: one running, one ready, so a worker never waits for the driver."""
@@ -66,16 +69,12 @@ class EpisodeWorker:
     ``functools.partial``), so the worker builds exactly what a local run builds."""
 
     def __init__(self, make_env, make_policy, on_step_factory=None):
-        import torch
-
         torch.set_num_threads(1)
         self.env = make_env()
         self.policy = make_policy(self.env)
         self.on_step = on_step_factory(self.policy) if on_step_factory else None
 
     def run(self, seed: int, record: bool = False) -> Episode:
-        from pipeline.rollout import run_episode
-
         return run_episode(self.env, self.policy, seed, on_step=self.on_step, record=record)
 
     def ready(self) -> bool:
@@ -141,15 +140,9 @@ def _unpack(files: dict[str, bytes], root: Path) -> None:
         path.write_bytes(data)
 
 
-def _train_remote(config, demo_files: dict[str, bytes] | None) -> tuple[dict, dict[str, bytes]]:
-    """Train one run in a scratch directory on the worker's node (the demo dataset unpacked there
+def _train_remote(train: Callable, config, demo_files: dict[str, bytes] | None) -> tuple[dict, dict[str, bytes]]:
+    """``train(config)`` in a scratch directory on the worker's node (the demo dataset unpacked there
     too); return its result and its files."""
-    import dataclasses
-
-    import torch
-
-    from pipeline.rl.train import train
-
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory(prefix="sweep_") as scratch:
         out = Path(scratch) / "run"
@@ -162,8 +155,8 @@ def _train_remote(config, demo_files: dict[str, bytes] | None) -> tuple[dict, di
     return result, files
 
 
-def ray_sweep(configs: list) -> Iterator[tuple[object, dict]]:
-    """Train every ``TrainConfig`` as one Ray task; yield (config, result) as runs finish, after
+def ray_sweep(configs: list, train: Callable) -> Iterator[tuple[object, dict]]:
+    """Train every ``TrainConfig`` as one Ray task running ``train`` (``pipeline.rl.train.train``); yield (config, result) as runs finish, after
     writing each run's files under its ``config.out`` on the driver. Demo datasets travel as
     objects (``pack_dataset``), so workers need no shared filesystem. Call ``connect`` first."""
     import ray
@@ -171,7 +164,7 @@ def ray_sweep(configs: list) -> Iterator[tuple[object, dict]]:
     task = ray.remote(num_cpus=1)(_train_remote)
     tables = {config.demos: ray.put(pack_dataset(config.demos))
               for config in configs if config.bc_warmstart and config.demos is not None}
-    pending = {task.remote(config, tables.get(config.demos) if config.bc_warmstart else None): config
+    pending = {task.remote(train, config, tables.get(config.demos) if config.bc_warmstart else None): config
                for config in configs}
     while pending:
         done, _ = ray.wait(list(pending), num_returns=1)

@@ -22,8 +22,17 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from pipeline.broyden import BroydenIBVS
+from pipeline.distributed import ray_episodes
+from pipeline.expert import MinkExpert
+from pipeline.rl.rest_point import TrimmedPolicy
+from pipeline.rl.sac import SACAgent
 from pipeline.rollout import Episode, Policy, proportional_policy, run_episodes, summarize
+from pipeline.servo_state import goal_contexts, step_state_size
 from pipeline.stats import wilson_interval
+from pipeline.viz import pick_frames, save_action_trace, save_match_explanations, save_servo_strip
+from tasks.ur5e import WRIST_CAMERA_SIZE
+from tasks.visual_servo import TEMPLATE_BOX, UR5eVisualServoEnv
 
 EVAL_SEED_OFFSET = 1_000_000
 TRAIN_SEED_OFFSET = 500_000
@@ -42,20 +51,16 @@ def make_controller(name: str, env, checkpoint: Path | None = None, ibvs_gain: f
     if name == "checkpoint":
         if checkpoint is None or not Path(checkpoint).is_file():
             raise FileNotFoundError(f"--checkpoint {checkpoint} is not a file; train one with scripts/train_sac.py")
-        from pipeline.rl.rest_point import TrimmedPolicy
-        from pipeline.rl.sac import SACAgent
         agent = SACAgent.load(checkpoint)
         check_state_size(agent, env, checkpoint)
         return TrimmedPolicy(agent) if trim else agent_policy(agent)
     if name == "expert":
-        from pipeline.expert import MinkExpert
         expert = MinkExpert.from_env(env)
         return lambda obs: torch.as_tensor(expert(obs))
     if name == "ibvs":
         action_dim = env.unwrapped.single_action_space.shape[0]
         return proportional_policy(ibvs_gain, error_key="matcher", action_dim=action_dim)
     if name == "broyden":
-        from pipeline.broyden import BroydenIBVS
         return BroydenIBVS(env.unwrapped.num_envs, env.unwrapped.single_action_space.shape[0])
     if name == "random":
         generator = torch.Generator().manual_seed(seed)
@@ -66,7 +71,6 @@ def make_controller(name: str, env, checkpoint: Path | None = None, ibvs_gain: f
 
 def check_state_size(agent, env, checkpoint: Path) -> None:
     """Refuse a checkpoint whose state size is not the env's, naming the ``--history`` it was trained with."""
-    from pipeline.perception.servo_state import step_state_size
     action_dim = env.unwrapped.single_action_space.shape[0]
     step = step_state_size(action_dim)
     env_size = env.single_state_space.shape[0]
@@ -103,9 +107,6 @@ def ibvs_actions(episode: Episode, gain: float = 10.0) -> np.ndarray:
 def save_action_picture(path: Path, name: str, episodes: list[Episode], ibvs_gain: float = 10.0) -> Path:
     """``viz.save_action_trace`` of the first failed episode (else the first): the controller's
     actions beside the IBVS law's on the same matcher states, and the true error (px)."""
-    from pipeline.viz import save_action_trace
-    from tasks.ur5e import WRIST_CAMERA_SIZE
-    from tasks.visual_servo import UR5eVisualServoEnv
 
     episode = next((e for e in episodes if not e.success), episodes[0])
     outcome = "success" if episode.success else f"failed, final error {episode.final_px_error:.1f} px"
@@ -117,8 +118,6 @@ def save_action_picture(path: Path, name: str, episodes: list[Episode], ibvs_gai
 def save_episode_strip(path: Path, episode: Episode, title: str, include: list[int] = ()) -> Path:
     """``viz.save_servo_strip`` of a recorded episode: frames spread over it plus ``include`` and its first
     relocalised one, each with the true target, the state's match and its score."""
-    from pipeline.viz import pick_frames, save_servo_strip
-    from tasks.ur5e import WRIST_CAMERA_SIZE
 
     moved = [i for i, relocalised in enumerate(episode.relocalised) if relocalised]
     idx = pick_frames(len(episode.images), include=[*include, *moved[:1]])
@@ -154,10 +153,6 @@ def save_failure_pictures(out: Path, name: str, evaluated: Episode, replay: Epis
     relocalised one; and, where ``matcher`` (the state's) can ``explain`` its matches and the task has a goal
     image, ``explained_NAME_SEED.png``: why the matcher's own match went where it did at the first lost
     step and the last step (``viz.save_match_explanations``, the true target circled)."""
-    from pipeline.perception.servo_state import goal_contexts
-    from pipeline.viz import save_match_explanations
-    from tasks.ur5e import WRIST_CAMERA_SIZE
-    from tasks.visual_servo import TEMPLATE_BOX, UR5eVisualServoEnv
 
     threshold = UR5eVisualServoEnv.E_THRESH * WRIST_CAMERA_SIZE / 2
     lost = lost_steps(replay, threshold)
@@ -199,7 +194,6 @@ def evaluate_on_ray(make_env, make_policy, num_episodes: int, num_workers: int,
     """``evaluate`` with the episodes spread over ``num_workers`` Ray actors (``pipeline.distributed``;
     ``connect`` first). The same seeds give the same episodes as ``evaluate``, except for the
     ``random`` controller, whose stream of random actions is per worker."""
-    from pipeline.distributed import ray_episodes
 
     seeds = [seed_offset + i for i in range(num_episodes)]
     episodes = list(tqdm(ray_episodes(seeds, make_env, make_policy, num_workers=num_workers,

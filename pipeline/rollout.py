@@ -26,6 +26,7 @@ from typing import Callable, Collection, Iterator, Sequence
 import numpy as np
 import torch
 
+from pipeline.servo_state import SCALE_ACTION_DIM, current_step_state
 from tasks.ur5e import HOME_CAMERA_HEIGHT, UR5eWristCam
 from tasks.visual_servo import CONTROL_FREQ, wrist_rgb
 
@@ -260,7 +261,6 @@ def proportional_policy(gain: float = 10.0, error_key: str = "true", action_dim:
     the matcher law adds a_z = -scale_gain * e_s (e_s = log sigma - log sigma* < 0: the target looks
     smaller than at the goal, so the camera is too high and goes down); the true law uses the height
     error instead, a_z = HEIGHT_GAIN * (camera z - goal z) in metres."""
-    from pipeline.perception.servo_state import SCALE_ACTION_DIM, current_step_state
 
     if action_dim not in (2, SCALE_ACTION_DIM):
         raise ValueError(f"the IBVS law drives 2 or {SCALE_ACTION_DIM} action axes, not {action_dim}")

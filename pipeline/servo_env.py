@@ -27,22 +27,19 @@ import torch
 from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
 import tasks
-from pipeline.perception import DEFAULT_MATCHER, SCALE_MATCHER
-from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, ServoStateWrapper
+from pipeline.perception import make_matcher
+from pipeline.perception.config import MatcherConfig, matcher_config
 from pipeline.pixel_state import PixelStateWrapper
-from tasks.visual_servo import CONTROL_MODES, variant_action_dim
+from pipeline.recipes import RECIPES
+from pipeline.servo_state import DEFAULT_SCALE_SOURCE, ServoStateWrapper
+from tasks.ur5e import UR5eWristCam
+from tasks.visual_servo import CONTROL_MODES, UR5eVisualServoEnv
 
 SIM_BACKENDS = ("physx_cpu", "physx_cuda")
 OBSERVATIONS = ("matcher", "pixels")
 
 
-def default_matcher(variant: str = "default", control_mode: str | None = None) -> str:
-    """``DEFAULT_MATCHER`` for 2-axis actions; ``SCALE_MATCHER`` for 3-axis ones, whose state holds
-    the scale error."""
-    return SCALE_MATCHER if variant_action_dim(variant, control_mode) == SCALE_ACTION_DIM else DEFAULT_MATCHER
-
-
-def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_envs: int = 1,
+def make_servo_env(matcher: MatcherConfig | str | None = None, *, variant: str = "default", num_envs: int = 1,
                    sim_backend: str = "physx_cpu", num_distractors: int = 4, reward_source: str = "true",
                    obs_mode: str = "rgb", matcher_device: str | None = None, observation: str = "matcher",
                    image_size: int = 64, history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE,
@@ -50,7 +47,8 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
     """The servo task with the matcher state, or with pixels (see the module docstring).
 
     Args:
-        matcher: matcher name (``pipeline.perception.MATCHER_NAMES``); None: ``default_matcher``.
+        matcher: a ``MatcherConfig`` or a preset's name (``perception.config.PRESETS``); None: the
+            variant's recipe's (``pipeline.recipes.RECIPES``).
         variant: task variant (``tasks.VARIANTS``).
         num_envs: parallel scenes.
         sim_backend: ``physx_cpu`` or ``physx_cuda``.
@@ -76,7 +74,7 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     if sim_backend not in SIM_BACKENDS:
         raise ValueError(f"sim_backend must be one of {SIM_BACKENDS}, got {sim_backend!r}")
-    matcher = matcher or default_matcher(variant, task_kwargs.get("control_mode"))
+    matcher = matcher_config(matcher or RECIPES[variant].matcher)
     kwargs = dict(matcher=matcher, variant=variant, num_distractors=num_distractors, reward_source=reward_source,
                   obs_mode=obs_mode, observation=observation, image_size=image_size, history=history,
                   scale_source=scale_source, relocalise=relocalise, **task_kwargs)
@@ -86,17 +84,16 @@ def make_servo_env(matcher: str | None = None, *, variant: str = "default", num_
     return _wrapped_task(num_envs=num_envs, sim_backend=sim_backend, matcher_device=device, **kwargs)
 
 
-def _wrapped_task(matcher: str, reward_source: str, matcher_device: str | None = None, observation: str = "matcher",
+def _wrapped_task(matcher: MatcherConfig, reward_source: str, matcher_device: str | None = None, observation: str = "matcher",
                   image_size: int = 64, history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE,
                   relocalise: int | None = None, **task_kwargs):
-    from pipeline.perception import make_matcher
 
     env = gym.make(tasks.ENV_ID, **task_kwargs)
     if observation == "pixels":
         return PixelStateWrapper(env, image_size)
-    deep = {"device": matcher_device} if matcher_device and matcher.startswith(("cnn_", "hncc_")) else {}
-    return ServoStateWrapper(env, matcher=make_matcher(matcher, **deep), reward_source=reward_source, history=history,
-                             scale_source=scale_source, relocalise=relocalise)
+    return ServoStateWrapper(env, matcher=make_matcher(matcher, device=matcher_device or "cpu"),
+                             reward_source=reward_source, history=history, scale_source=scale_source,
+                             relocalise=relocalise)
 
 
 class _UnbatchedServoEnv(CPUGymWrapper):
@@ -132,8 +129,6 @@ class CPUProcessVectorEnv(gym.Env):
     ``ServoStateWrapper``, ``single_state_space``."""
 
     def __init__(self, num_envs: int, **env_kwargs):
-        from tasks.ur5e import UR5eWristCam
-        from tasks.visual_servo import UR5eVisualServoEnv
 
         self.num_envs = num_envs
         self.E_THRESH, self.FAIL_RETURN = UR5eVisualServoEnv.E_THRESH, UR5eVisualServoEnv.FAIL_RETURN

@@ -2,16 +2,22 @@
 
     python scripts/benchmark_matching.py --scenes 500 --out outputs/matching
     python scripts/benchmark_matching.py --zoom 0.7 1.4          # images zoomed about their centre
-    python scripts/benchmark_matching.py --variant realistic     # the task's realistic scenes
+    python scripts/benchmark_matching.py --variant realistic     # the task's realistic scenes, their matchers
     python scripts/benchmark_matching.py --pairs ../shared/data/KTMdata   # real image pairs
+    python scripts/benchmark_matching.py --methods pixel_ncc scale --scales 1.0 --no-verify   # one scale, unverified
 
-Scenes: writes results.json, table.md, examples.png, config.json and, per CNN method (cnn_*, hncc_*),
+``--methods`` takes matcher presets (``perception.config.PRESETS``; default: the variant's
+``BENCHMARK_METHODS``, which hold its recipe's matcher); ``--backbone``, ``--scales``, ``--tap-weights``,
+``--parts`` and ``--no-verify`` change those fields of every deep preset run (results keep the preset's
+name and record the configuration that ran).
+
+Scenes: writes results.json, table.md, examples.png, config.json and, per CNN method,
 explained_NAME.png (the look-alikes cut out of each goal picture, the part of the template that scored
 the match and the best score near the target, on misses and hits) into --out; results.json and table.md
 also sort each CNN method's misses by how its first grid scored the target's place against the match's
-(``benchmark.miss_causes``) and, for a cascade (``*_cascade``), count the frames its whole template's pass
+(``matching_benchmark.miss_causes``) and, for a cascade (``robust_cascade``), count the frames its whole template's pass
 decided and those it escalated, with each part's match rate and median ms (see
-``pipeline.perception.benchmark`` for the protocol); the last line printed is one JSON object
+``pipeline.matching_benchmark`` for the protocol); the last line printed is one JSON object
 {"methods": {NAME: {"match_rate": ..., "ms_per_match": ... (median), "ms_per_match_mean": ...}}, "host": ...}.
 Real pairs (``--pairs``, see ``pipeline.perception.real_pairs``): writes results.json, success.png,
 config.json and, per CNN method, explained_NAME.png (misses at IoU 0.5 first); prints the
@@ -37,16 +43,18 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Literal  # noqa: E402
 
 import cv2  # noqa: E402
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-from pipeline.perception import (MATCHER_NAMES, HierarchicalNCCMatcher, MatcherName, TemplateMatcher,  # noqa: E402
-                                 make_matcher)
-from pipeline.perception.benchmark import (Frames, batched_ms_per_image, example_grid, explained_grid,  # noqa: E402
-                                           markdown_table, miss_causes, render_frames, run_method, summarise,
-                                           write_json, zoom_frames)
+from pipeline.matching_benchmark import (Frames, batched_ms_per_image, example_grid, explained_grid,  # noqa: E402
+                                         markdown_table, miss_causes, render_frames, run_method, summarise,
+                                         write_json, zoom_frames)
+from pipeline.perception import HierarchicalNCCMatcher, TemplateMatcher, make_matcher  # noqa: E402
+from pipeline.perception.config import PRESETS, MatcherConfig, MatcherPreset  # noqa: E402
+from pipeline.perception.hierarchical import PART_VERIFICATIONS  # noqa: E402
 from pipeline.perception.real_pairs import explained_pairs, load_pairs, run_on_pairs, success_plot  # noqa: E402
 from pipeline.perception.weights import MissingWeightsError  # noqa: E402
 from tasks import Variant  # noqa: E402
@@ -69,20 +77,25 @@ class MatchingArgs:
     (a synthetic camera-height change; the template keeps its scale)."""
     pairs: Path | None = None
     """Folder of real image pairs (KTM layout): run the real-pair benchmark instead of scenes."""
-    methods: tuple[MatcherName, ...] = MATCHER_NAMES
-    """Methods to compare; CNN methods whose weights are missing are skipped with a note."""
+    methods: tuple[MatcherPreset, ...] | None = None
+    """Matcher presets to compare (None: ``BENCHMARK_METHODS`` of the variant, or ``PAIR_METHODS`` with
+    --pairs); CNN methods whose weights are missing are skipped with a note."""
     threads: int = 2
     """Torch and OpenCV threads."""
     device: str = "cpu"
     """Torch device of the CNN matchers."""
-    hncc_scales: tuple[float, ...] | None = None
-    """Template scales of the hncc_* matchers (default: theirs; 1.0 = no scale search)."""
-    hncc_weights: tuple[float, ...] | None = None
-    """Fusion weight per tap of the hncc_* matchers, e.g. 1 2 0 (default: theirs); a weight of 0 leaves
-    that tap out, and the backbone pass stops before it (one scale without block 7: docs/design.md, stop 37)."""
-    hncc_verify: bool = True
-    """Let the hncc_* matchers verify ambiguous peaks at twice the resolution (``Verification``);
-    --no-hncc-verify matches once, on the first grid only."""
+    backbone: str | None = None
+    """Backbone of every deep method (default: theirs, mobilenet_v2; vgg16 needs its weights in torchvision's cache)."""
+    scales: tuple[float, ...] | None = None
+    """Template scales of the fused methods (default: theirs; 1.0 = no scale search)."""
+    tap_weights: tuple[float, ...] | None = None
+    """Fusion weight per tap of the fused methods, e.g. 1 2 0 (default: theirs); a weight of 0 leaves that
+    tap out, and the backbone pass stops before it."""
+    parts: Literal["whole", "halves"] | None = None
+    """What the fused methods' taps correlate (default: theirs): the whole template or its best half."""
+    verify: bool = True
+    """Let the fused methods verify ambiguous peaks at twice the resolution, as they do by default;
+    --no-verify matches once, on the first grid only."""
     frames: Path | None = None
     """npz cache of rendered frames: loaded if it exists (and has --scenes frames), else written."""
     examples: int = 8
@@ -105,33 +118,53 @@ def load_or_render(args) -> tuple[Frames, int | None]:
     return frames, rejected
 
 
-DEEP_PREFIXES = ("cnn_", "hncc_")
+SCENE_METHODS = ("sift", "orb", "pixel_ncc", "paper", "paper_verified")
+CLUTTER_METHODS = ("pixel_ncc", "paper", "scale", "robust", "robust_cascade")
+BENCHMARK_METHODS = {"default": SCENE_METHODS, "uncalibrated": SCENE_METHODS, "realistic": CLUTTER_METHODS,
+                     "hard": CLUTTER_METHODS}
+"""The presets compared on each variant's scenes by default: the baselines, the paper's matcher and
+those the variant's recipe may use (``pipeline.recipes.RECIPES``)."""
+PAIR_METHODS = ("pixel_ncc", "paper", "scale", "photo")
+"""The presets compared on real image pairs by default."""
+
+
+def configured(name: str, args) -> MatcherConfig:
+    """Preset ``name`` with the command line's field overrides (``--backbone`` and ``--scales`` on deep
+    presets; ``--tap-weights``, ``--parts`` and ``--no-verify`` on fused ones)."""
+    config = PRESETS[name]
+    if not config.is_deep:
+        return config
+    if args.backbone is not None:
+        config = config.replace(backbone=args.backbone)
+    if args.scales is not None:
+        config = config.replace(scales=args.scales)
+    if config.method != "fused":
+        return config
+    if args.tap_weights is not None:
+        config = config.replace(tap_weights=args.tap_weights)
+    if args.parts is not None:  # a verification then checks as many places as that part's default does
+        config = config.replace(parts=args.parts, verification=config.verification and PART_VERIFICATIONS[args.parts])
+    return config if args.verify else config.replace(verification=None)
 
 
 def build_matcher(name: str, args, skipped: dict) -> TemplateMatcher | None:
-    """The matcher called ``name``, or None (noted in ``skipped``) if its weights are missing."""
-    kwargs = dict(device=args.device) if name.startswith(DEEP_PREFIXES) else {}
-    if name.startswith("hncc_") and args.hncc_scales:
-        kwargs["scales"] = tuple(args.hncc_scales)
-    if name.startswith("hncc_") and args.hncc_weights:
-        kwargs["weights"] = tuple(args.hncc_weights)
-    if name.startswith("hncc_") and not args.hncc_verify:
-        kwargs["verification"] = None
+    """Preset ``name`` as configured by the command line, or None (noted in ``skipped``) if its
+    weights are missing; a configuration that cannot be made exits with the reason."""
     try:
-        return make_matcher(name, **kwargs)
+        return make_matcher(configured(name, args), device=args.device if PRESETS[name].is_deep else "cpu")
     except MissingWeightsError as error:
         skipped[name] = str(error)
         print(f"skipping {name}: {error}", file=sys.stderr)
         return None
-    except ValueError as error:  # e.g. --hncc-weights of the wrong length
+    except ValueError as error:  # e.g. --tap-weights of the wrong length
         sys.exit(f"benchmark_matching: {name}: {error}")
 
 
 def host_record(config: dict) -> dict:
     """What makes ms from two runs incomparable: OpenMP's wait policy, threads, and the 1-minute load
-    average when the run started and now (docs/design.md: the same match took 17-28 ms in one hour);
-    and the run's peak resident memory, GB (KTM's smallest templates are enlarged 5x with their images:
-    12 GB with the halves' matchers, docs/design.md, stop 38)."""
+    average when the run started and now (the same match took 17-28 ms in one hour here); and the run's
+    peak resident memory, GB (KTM's smallest templates are enlarged 5x with their images: 12 GB with the
+    halves' matchers)."""
     return dict(omp_wait_policy=config["omp_wait_policy"], threads=config["threads"],
                 load_1min_start=config["load_1min"], load_1min_end=round(os.getloadavg()[0], 2),
                 peak_rss_gb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2))
@@ -147,9 +180,8 @@ def with_ratio_to_pixel_ncc(methods: dict) -> dict:
 
 
 def slow_on_pairs_note(matcher: TemplateMatcher) -> str | None:
-    """What to expect before a scale-searching, verifying hncc matcher runs on real photographs (up to
-    1280 x 720 px: a median 2.2 s per KTM pair at 1 thread here, stop 31; the halves 8-25 s, stop 33), and
-    the faster setting."""
+    """What to expect before a scale-searching, verifying fused matcher runs on real photographs (up to
+    1280 x 720 px: a median 2.2 s per KTM pair at 1 thread here; the halves 8-25 s), and the faster setting."""
     if not isinstance(matcher, HierarchicalNCCMatcher) or not matcher.estimates_scale or matcher.verification is None:
         return None
     cost = ("scores four halves of every template: on the KTM photographs that took 8-25 s per pair at 1 thread on "
@@ -157,8 +189,8 @@ def slow_on_pairs_note(matcher: TemplateMatcher) -> str | None:
             "which are enlarged 5x with their images" if matcher.parts == "halves" else
             "on the KTM photographs that took a median 2.2 s per pair at 1 thread (the 200 pairs about 12 min)")
     return (f"note: {matcher.name} searches {len(matcher.scales)} scales and verifies ambiguous peaks, and {cost}; "
-            "--hncc-scales 1.0 --no-hncc-verify took 0.46 s for the whole template, and scored higher there for hncc "
-            "and its look-alikes (docs/design.md, 'Real image pairs')")
+            "the photo preset (one scale, unverified) took 0.46 s for the whole template and scored higher there "
+            "(docs/design.md, 'Real image pairs')")
 
 
 def main_pairs(args, config: dict) -> None:
@@ -185,6 +217,8 @@ def main_pairs(args, config: dict) -> None:
 
 def main() -> None:
     args = tyro.cli(MatchingArgs, description=__doc__)
+    if args.methods is None:
+        args.methods = PAIR_METHODS if args.pairs is not None else BENCHMARK_METHODS[args.variant]
     args.out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)
@@ -209,6 +243,7 @@ def main() -> None:
     for name, matcher in matchers.items():
         result = run_method(matcher, frames)
         summaries[name] = summarise(result, frames, zoom)
+        summaries[name]["config"] = matcher.config.to_record()
         if hasattr(matcher, "extractor"):
             summaries[name]["layer"] = matcher.extractor.name
             summaries[name]["batched_ms_per_image"] = batched_ms_per_image(matcher, frames)
@@ -221,7 +256,7 @@ def main() -> None:
     write_json(args.out / "results.json", dict(config=config, n_frames=len(frames), rejected_frames=rejected,
                                                skipped=skipped, methods=summaries))
     print(table)
-    cnn_first = sorted(predictions, key=lambda n: not n.startswith(DEEP_PREFIXES))
+    cnn_first = sorted(predictions, key=lambda n: not PRESETS[n].is_deep)
     example_grid(frames, {n: predictions[n] for n in cnn_first}, args.out / "examples.png", args.examples)
     for name, matcher in matchers.items():
         if hasattr(matcher, "explain"):

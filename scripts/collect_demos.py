@@ -1,8 +1,12 @@
 """Record mink-expert demonstrations of UR5eVisualServo-v1 into a LeRobot v3 dataset.
 
-    python scripts/collect_demos.py --episodes 100
+    python scripts/collect_demos.py                                 # the default variant's recipe -> datasets/default_demos
+    python scripts/collect_demos.py --variant realistic             # that variant's recipe -> datasets/realistic_demos
     python scripts/collect_demos.py --episodes 50 --resume          # append 50 more (next seeds)
-    lerobot-dataset-viz --repo-id local/ur5e_servo_demos --root datasets/ur5e_servo_demos --episode-index 0
+    lerobot-dataset-viz --repo-id local/default_demos --root datasets/default_demos --episode-index 0
+
+``--variant X`` applies that variant's recipe (``pipeline/recipes.py``: matcher, episodes, DART noise,
+history, probing, relocalisation); every field stays overridable (``--help`` shows the resolved values).
 
 Episode i uses seed ``--seed + i`` (continuing after the dataset's existing episodes with
 ``--resume``). Every finished episode is committed atomically: Ctrl-C (it stops after the episode in
@@ -32,16 +36,17 @@ from tqdm import tqdm  # noqa: E402
 from pipeline.data import DemoWriter, check_dataset, default_state_names  # noqa: E402
 from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
 from pipeline.distributed import WorkerDied, with_ray_default  # noqa: E402
-from pipeline.perception.servo_state import DEFAULT_SCALE_SOURCE, relocalise_problem, scale_matcher_problem  # noqa: E402
-
-DEFAULT_NAME = "ur5e_servo_demos"
+from pipeline.perception.config import matcher_config  # noqa: E402
+from pipeline.recipes import RECIPES, demos_root, variant_in  # noqa: E402
+from pipeline.servo_state import DEFAULT_SCALE_SOURCE, relocalise_problem, scale_matcher_problem  # noqa: E402
+from tasks.visual_servo import UNCALIBRATED_VARIANTS  # noqa: E402
 
 
 @dataclass
 class CollectArgs:
-    episodes: int = 100
+    episodes: int = RECIPES["default"].demo_episodes
     """Episodes to record in this run."""
-    root: Path = Path("datasets") / DEFAULT_NAME
+    root: Path = Path(demos_root("default"))
     """Dataset directory."""
     repo_id: str | None = None
     """LeRobot repo id stored in the metadata (default local/<root name>)."""
@@ -60,11 +65,20 @@ class CollectArgs:
     """Let third-party warnings and logs through."""
     data: Annotated[CollectConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=CollectConfig)
 
+    @classmethod
+    def for_variant(cls, variant: str) -> "CollectArgs":
+        """The command line's defaults under ``--variant variant``: its recipe."""
+        return cls(episodes=RECIPES[variant].demo_episodes, root=Path(demos_root(variant)),
+                   data=CollectConfig.for_variant(variant))
+
 
 def parse_args(argv=None) -> CollectArgs:
-    args = tyro.cli(CollectArgs, args=with_ray_default(sys.argv[1:] if argv is None else argv), description=__doc__)
+    argv = with_ray_default(sys.argv[1:] if argv is None else argv)
+    args = tyro.cli(CollectArgs, args=argv, default=CollectArgs.for_variant(variant_in(argv)), description=__doc__)
     relocalise = relocalise_problem(args.data.num_axes, DEFAULT_SCALE_SOURCE, args.data.relocalise)
-    matcher = scale_matcher_problem(args.data.num_axes, args.data.matcher)
+    config = matcher_config(args.data.matcher)
+    matcher = scale_matcher_problem(args.data.num_axes, config.name, config.estimates_scale)
+    uncalibrated = args.data.variant in UNCALIBRATED_VARIANTS
     problems = [message for failed, message in (
         (args.episodes < 1, "--episodes must be >= 1"),
         (args.num_envs < 1, "--num-envs must be >= 1"),
@@ -72,9 +86,17 @@ def parse_args(argv=None) -> CollectArgs:
         (args.resume and args.overwrite, "--resume and --overwrite exclude each other"),
         (relocalise is not None, f"--variant {args.data.variant} --relocalise {args.data.relocalise}: {relocalise}"),
         (matcher is not None, f"--variant {args.data.variant} --matcher {args.data.matcher}: {matcher}"),
+        (uncalibrated and args.data.history < 1,
+         f"--variant {args.data.variant} hides the camera mount, which a policy can only identify from a history of "
+         "how its actions moved the image: BC on demos without one succeeded in 1 of 20 held-out episodes; keep the "
+         "recipe's --history 4 (>= 1)"),
     ) if failed]
     if problems:
         sys.exit("collect_demos: " + "; ".join(problems))
+    if uncalibrated and args.data.probe_steps < 1:
+        print(f"collect_demos: warning: --probe-steps 0 on --variant {args.data.variant}: the history shows no image "
+              "motion before the first servo step; the recipe's 2 probe steps gave BC 100 % (docs/design.md, "
+              "\"Uncalibrated variant\")", file=sys.stderr)
     return args
 
 

@@ -1,10 +1,15 @@
 """Evaluate controllers on held-out seeds of UR5eVisualServo-v1 (matcher state, CPU).
 
-    python scripts/evaluate.py --checkpoint runs/warm_seed0/agent.pt                 # + expert, ibvs, random
-    python scripts/evaluate.py --checkpoint bc=runs/warm_seed0/agent_bc.pt warm=runs/warm_seed0/agent.pt
+    python scripts/evaluate.py --checkpoint runs/default_warm_seed0/agent.pt          # + expert, ibvs, random
+    python scripts/evaluate.py --checkpoint bc=runs/default_warm_seed0/agent_bc.pt sac=runs/default_warm_seed0/agent.pt
+    python scripts/evaluate.py --variant realistic --checkpoint bc=runs/realistic_warm_seed0/agent_bc.pt \
+        sac=runs/realistic_warm_seed0/agent.pt
     python scripts/evaluate.py --controllers expert ibvs --episodes 50 --out reports/eval
     python scripts/evaluate.py --checkpoint bc=RUN/agent_bc.pt sac=RUN/agent.pt --controllers checkpoint --trim
     python scripts/evaluate.py --variant uncalibrated --controllers expert ibvs broyden --by-psi
+
+``--variant X`` applies that variant's recipe (matcher, history, relocalisation; ``pipeline/recipes.py``);
+a checkpoint whose run (its ``config.json``) used other settings is refused, naming them.
 
 For each controller: success rate, median final pixel error, median steps to threshold, mean
 return; then the final pixel errors side by side (median, quartiles, and the share of episodes
@@ -47,12 +52,14 @@ from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_t
                                  evaluate, evaluate_on_ray, final_error_comparison, final_error_table,
                                  make_controller, markdown_table, replay_recorded, save_action_picture,
                                  save_episode_strip, save_failure_pictures)
-from pipeline.perception import MatcherName, TemplateMatcher, make_matcher  # noqa: E402
+from pipeline.distributed import connect, with_ray_default  # noqa: E402
+from pipeline.perception import TemplateMatcher, make_matcher  # noqa: E402
+from pipeline.perception.config import MatcherPreset, matcher_config  # noqa: E402
 from pipeline.perception.goal_registration import GoalRegistration  # noqa: E402
-from pipeline.perception.servo_state import (DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, SCALE_SOURCES, goal_contexts,  # noqa: E402
-                                             relocalise_problem, scale_matcher_problem)
-from pipeline.distributed import with_ray_default  # noqa: E402
-from pipeline.servo_env import default_matcher, make_servo_env  # noqa: E402
+from pipeline.recipes import RECIPES, variant_in  # noqa: E402
+from pipeline.servo_env import make_servo_env  # noqa: E402
+from pipeline.servo_state import (DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, SCALE_SOURCES, goal_contexts,  # noqa: E402
+                                  relocalise_problem, scale_matcher_problem)
 from pipeline.viz import save_psi_plot, save_registration_views  # noqa: E402
 from tasks import Variant  # noqa: E402
 from tasks.visual_servo import CONTROL_MODES, UNCALIBRATED_VARIANTS, variant_action_dim  # noqa: E402
@@ -70,19 +77,18 @@ class EvalArgs:
     """Held-out episodes per controller."""
     seed_offset: int = EVAL_SEED_OFFSET
     """First held-out seed."""
-    matcher: MatcherName | None = None
-    """Matcher producing the state s(t) (None: the variant's default, see train_sac.py --help)."""
+    matcher: MatcherPreset = RECIPES["default"].matcher
+    """Matcher preset producing the state s(t) (must match the checkpoints' training)."""
     variant: Variant = "default"
     """Task variant."""
-    history: int = 0
-    """Past per-step states stacked into the policy state (must match the checkpoint's training)."""
+    history: int = RECIPES["default"].history
+    """Past per-step states stacked into the policy state (must match the checkpoints' training)."""
     scale_source: Literal[SCALE_SOURCES] = DEFAULT_SCALE_SOURCE
     """Where the 3-axis state's scale error comes from: the goal-image registration or the matcher's
     own scale estimate (must match the checkpoint's training)."""
-    relocalise: int | None = None
+    relocalise: int = RECIPES["default"].relocalise
     """3-axis variants with the goal registration: where the match registers weakly on the goal
-    image, check the matcher's best K places too and take the best-registered one (None: 8 there;
-    0: off)."""
+    image, check the matcher's best K places too and take the best-registered one (0: off)."""
     by_psi: bool = False
     """Also bin the episodes by the camera mount's |psi| (variants uncalibrated and hard)."""
     num_envs: int = 1
@@ -108,16 +114,44 @@ class EvalArgs:
     verbose: bool = False
     """Let third-party warnings and logs through."""
 
+    @classmethod
+    def for_variant(cls, variant: str) -> "EvalArgs":
+        """The command line's defaults under ``--variant variant``: its recipe's state settings."""
+        recipe = RECIPES[variant]
+        return cls(variant=variant, matcher=recipe.matcher, history=recipe.history, relocalise=recipe.relocalise)
+
+
+STATE_SETTINGS = ("variant", "matcher", "history", "relocalise")
+"""What a checkpoint's policy state depends on: its run's (``config.json``) must be this evaluation's."""
+
+
+def checkpoint_mismatch(path: Path, args: EvalArgs) -> str | None:
+    """Why the agent at ``path`` cannot be evaluated under ``args`` (its run's ``config.json`` names
+    other state settings), or None (also where the run recorded no config)."""
+    config_path = path.parent / "config.json"
+    if not config_path.is_file():
+        return None
+    trained = json.loads(config_path.read_text())
+    differing = {k: trained[k] for k in STATE_SETTINGS if k in trained and trained[k] != getattr(args, k)}
+    if not differing:
+        return None
+    return (f"{path} was trained with " + ", ".join(f"{k} {v!r}" for k, v in differing.items())
+            + ", this evaluation uses " + ", ".join(f"{k} {getattr(args, k)!r}" for k in differing)
+            + ": pass " + " ".join(f"--{k} {v}" for k, v in differing.items()))
+
 
 def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     """The arguments, the checkpoints by label and the controllers to run."""
-    args = tyro.cli(EvalArgs, args=with_ray_default(sys.argv[1:] if argv is None else argv), description=__doc__)
+    argv = with_ray_default(sys.argv[1:] if argv is None else argv)
+    args = tyro.cli(EvalArgs, args=argv, default=EvalArgs.for_variant(variant_in(argv)), description=__doc__)
     checkpoints = {}
     for item in args.checkpoint:
         label, _, path = item.rpartition("=")
         path = Path(path)
         if not path.is_file():
             sys.exit(f"evaluate: --checkpoint {path} is not a file (train one with scripts/train_sac.py)")
+        if (mismatch := checkpoint_mismatch(path, args)) is not None:
+            sys.exit(f"evaluate: {mismatch}")
         checkpoints[label or path.parent.name] = path
     controllers = list(args.controllers or (["checkpoint"] if checkpoints else []) + ["expert", "ibvs", "random"])
     if "checkpoint" in controllers and not checkpoints:
@@ -132,7 +166,8 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     relocalise = relocalise_problem(variant_action_dim(args.variant), args.scale_source, args.relocalise)
     if relocalise:
         sys.exit(f"evaluate: --variant {args.variant} --relocalise {args.relocalise}: {relocalise}")
-    matcher = scale_matcher_problem(variant_action_dim(args.variant), args.matcher)
+    config = matcher_config(args.matcher)
+    matcher = scale_matcher_problem(variant_action_dim(args.variant), config.name, config.estimates_scale)
     if matcher:
         sys.exit(f"evaluate: --variant {args.variant} --matcher {args.matcher}: {matcher}")
     labels = (list(checkpoints) if "checkpoint" in controllers else [])
@@ -179,8 +214,6 @@ def main(argv=None) -> dict:
     make_env = partial(make_servo_env, args.matcher, variant=args.variant, history=args.history,
                        scale_source=args.scale_source, relocalise=args.relocalise)
     if args.ray is not None:
-        from pipeline.distributed import connect
-
         connect(args.ray, num_cpus=args.num_envs)
         env = None
     else:
@@ -188,7 +221,7 @@ def main(argv=None) -> dict:
     results, episodes_by_name = {}, {}
     # the state's matcher again, once per run, for the registration pictures (3-axis, goal registration)
     pictured = args.scale_source == "goal_registration" and variant_action_dim(args.variant) == SCALE_ACTION_DIM
-    picture_matcher = make_matcher(args.matcher or default_matcher(args.variant)) if pictured else None
+    picture_matcher = make_matcher(args.matcher) if pictured else None
     replay_env = env  # where failed episodes are run again with images (a one-env copy on Ray)
     explaining = None  # the state's matcher again, built at the first failure, for explained_NAME_SEED.png
     try:
@@ -219,8 +252,7 @@ def main(argv=None) -> dict:
             failed = [e for e in episodes if not e.success][:args.explain_failures] if controller != "random" else []
             if failed:
                 replay_env = replay_env or make_env(num_envs=1)
-                explaining = explaining or picture_matcher or make_matcher(
-                    args.matcher or default_matcher(args.variant))
+                explaining = explaining or picture_matcher or make_matcher(args.matcher)
                 replayer = make_controller(controller, replay_env, checkpoint=checkpoint, ibvs_gain=args.ibvs_gain,
                                            trim=trim)
                 for episode in tqdm(failed, desc=f"{name}: failed episodes re-run for pictures", unit="episode",

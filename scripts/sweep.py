@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-from pipeline.distributed import with_ray_default  # noqa: E402
+from pipeline.distributed import connect, ray_sweep, with_ray_default  # noqa: E402
 from pipeline.rl.train import TrainConfig, train  # noqa: E402
 from tasks import Variant  # noqa: E402
 
@@ -83,10 +83,8 @@ def main(argv=None) -> dict:
     (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
     results = {}
     if args.ray is not None:
-        from pipeline.distributed import connect, ray_sweep
-
         connect(args.ray, num_cpus=len(configs))
-        for config, result in ray_sweep(configs):
+        for config, result in ray_sweep(configs, train):
             results[config.out.name] = result
             print(json.dumps({"run": config.out.name, **{m: result.get(m) for m in METRICS}}))
     else:

@@ -150,7 +150,7 @@ def test_demos_recorded_without_relocalisation_are_refused_by_an_agent_that_relo
     import json
 
     from pipeline.data.collect import CollectConfig
-    from pipeline.perception.servo_state import scale_settings
+    from pipeline.servo_state import scale_settings
     from pipeline.rl.demos import check_demo_settings
 
     assert CollectConfig(variant="realistic").data_settings()["relocalise"] == 8  # the 3-axis default
@@ -237,7 +237,7 @@ def test_a_match_that_jumps_to_a_look_alike_gives_way_to_the_place_near_the_last
     and the two took turns to the end (21.9 px); with it, the place near the last match (the target) is
     kept, and it stays on the target."""
     from pipeline.evaluation import make_controller
-    from pipeline.perception.servo_state import RELOCALISE_JUMP_PX
+    from pipeline.servo_state import RELOCALISE_JUMP_PX
     from pipeline.rollout import run_episode
     from pipeline.servo_env import make_servo_env
 

@@ -550,7 +550,7 @@ def test_look_alikes_seen_in_the_template_s_picture_are_explained_away(hncc, see
     find the target, or both take the look-alike."""
     from pipeline.perception import matcher_settings
     from pipeline.perception.base import TemplateContext
-    from pipeline.perception.servo_state import goal_contexts
+    from pipeline.servo_state import goal_contexts
 
     look_alikes = make_matcher("hncc_mobilenet_v2_lookalikes")
     assert look_alikes.uses_context and not hncc.uses_context
@@ -586,7 +586,7 @@ def test_explain_names_the_half_that_scored_a_half_hidden_target(halves, seed, s
 def test_explain_shows_the_look_alikes_cut_out_and_adds_up_to_the_match_score(tmp_path):
     """Unverified, the match's score is the tap-weighted best part less the weighted best look-alike at
     its cell; the picture of it is written."""
-    from pipeline.perception.servo_state import goal_contexts
+    from pipeline.servo_state import goal_contexts
     import matplotlib.pyplot as plt
 
     from pipeline.viz import save_match_explanations
@@ -634,7 +634,7 @@ def test_explain_scores_the_true_target_s_place_beside_the_match(cnn, hncc):
 def test_benchmark_misses_are_sorted_by_the_target_s_score_against_the_match_s(hncc):
     """hncc takes the look-alike: a miss whose target's place the first grid scored below the match's; the same
     image with the target's mask moved into a corner, where no template centre lies, is a miss off the grid."""
-    from pipeline.perception.benchmark import MISS_CAUSES, Frames, miss_causes, miss_causes_table
+    from pipeline.matching_benchmark import MISS_CAUSES, Frames, miss_causes, miss_causes_table
 
     _, image, template = look_alike_in_picture(2, 15)
     masks = np.zeros((2, *image.shape[:2]), bool)

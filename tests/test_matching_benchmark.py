@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.perception.benchmark import MISS_CAUSES, Frames, hits_of, subsets, target_component, zoom_frames
+from pipeline.matching_benchmark import MISS_CAUSES, Frames, hits_of, subsets, target_component, zoom_frames
 from pipeline.stats import wilson_interval
 from pipeline.perception.real_pairs import ImagePair, box_iou, load_pairs, score_matches
 
@@ -192,7 +192,7 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     from pathlib import Path
 
     from pipeline.perception import make_matcher
-    from pipeline.perception.benchmark import render_frames, run_method
+    from pipeline.matching_benchmark import render_frames, run_method
     from tasks.visual_servo import TEMPLATE_BOX
 
     frames, _ = render_frames(2, 4, variant="realistic")

@@ -201,7 +201,7 @@ def test_image_rotation_augment_lets_demos_of_one_quadrant_teach_every_direction
 def test_image_rotation_turns_errors_previous_and_next_action_by_one_angle():
     from pipeline.rl.augment import image_plane_pairs, rotate_image_errors
     from pipeline.rl.buffer import Batch
-    from pipeline.perception.servo_state import state_layout
+    from pipeline.servo_state import state_layout
 
     error_dims, previous_action_dims = state_layout(3)  # (e_x, e_y, gamma, e_s, a_x, a_y, a_z)
     pairs = image_plane_pairs(error_dims, previous_action_dims, 3)

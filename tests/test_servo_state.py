@@ -8,7 +8,7 @@ import torch
 
 import tasks
 from pipeline.perception import make_matcher
-from pipeline.perception.servo_state import ServoStateWrapper
+from pipeline.servo_state import ServoStateWrapper
 from pipeline.perception.weights import seed_mobilenet_v2
 
 

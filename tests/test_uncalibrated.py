@@ -9,12 +9,12 @@ import torch
 from pipeline.data.collect import PROBE_ACTION, DartExpert
 from pipeline.expert import MinkExpert
 from pipeline.perception.base import TemplateMatcher
-from pipeline.perception.servo_state import state_layout
+from pipeline.servo_state import state_layout
 from pipeline.rl.augment import image_error_pairs, rotate_image_errors
 from pipeline.rl.buffer import Batch
 from pipeline.rl.mount_features import MountFeatures
 from pipeline.rl.sac import SACAgent, SACConfig
-from pipeline.perception.servo_state import ServoStateWrapper, current_step_state
+from pipeline.servo_state import ServoStateWrapper, current_step_state
 from tasks import ENV_ID
 from tasks.ur5e import CAMERA_MOUNT_LINK, CAMERA_OPTICAL_LINK, OPTICAL_TO_CAMERA_LINK
 from tasks.visual_servo import mount_rotation

@@ -16,25 +16,27 @@ import numpy as np
 import torch
 
 from pipeline.data.schema import environment_state_from_obs, wrist_image_from_obs
+from pipeline.distributed import connect, ray_episodes
 from pipeline.expert import MinkExpert, inject_noise
-from pipeline.perception import MatcherName, matcher_settings
-from pipeline.perception.servo_state import scale_settings
+from pipeline.perception.config import MatcherPreset, matcher_config
+from pipeline.recipes import RECIPES
 from pipeline.rollout import Episode, Step, run_episodes
-from pipeline.servo_env import default_matcher, make_servo_env
+from pipeline.servo_env import make_servo_env
+from pipeline.servo_state import scale_settings
 from tasks import Variant
 from tasks.visual_servo import CONTROL_MODES, variant_action_dim
 
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """What defines a recorded frame (checked again on ``--resume``)."""
+    """What defines a recorded frame (checked again on ``--resume``). The defaults are the default
+    variant's recipe; ``for_variant`` gives another variant's (``pipeline.recipes.RECIPES``)."""
 
-    matcher: MatcherName | None = None
-    """Matcher that produces ``observation.state`` (None: cnn_mobilenet_v2 for 2-axis actions,
-    hncc_mobilenet_v2 for 3-axis ones, whose state holds the scale error)."""
+    matcher: MatcherPreset = RECIPES["default"].matcher
+    """Matcher preset that produces ``observation.state`` (``perception.config.PRESETS``)."""
     variant: Variant = "default"
     """Task variant (``tasks.VARIANTS``)."""
-    noise: float = 0.0
+    noise: float = RECIPES["default"].noise
     """DART noise std on the executed action (normalised action units, 1 = max speed); the clean
     expert action is what is recorded."""
     num_distractors: int = 4
@@ -42,17 +44,24 @@ class CollectConfig:
     control_mode: Literal["pd_tool_vel", "pd_tool_vel_z"] | None = None
     """``pd_tool_vel`` (v_x, v_y) or ``pd_tool_vel_z`` (v_x, v_y, v_z); None: the variant's own
     (``tasks.visual_servo.CONTROL_MODES``)."""
-    history: int = 0
+    history: int = RECIPES["default"].history
     """Past per-step states stacked into ``observation.state`` (``ServoStateWrapper``; the schema's
     state names say so, ``pipeline.data.schema.default_state_names``)."""
-    probe_steps: int = 0
+    probe_steps: int = RECIPES["default"].probe_steps
     """Steps at each episode's start in which the expert probes instead of servoing: it applies
     (and records) ``PROBE_ACTION``, without noise, so a policy that sees a history can tell the
     camera mount from the image motion before the first servo step (uncalibrated variants; 0: none)."""
-    relocalise: int | None = None
+    relocalise: int = RECIPES["default"].relocalise
     """Where the match registers weakly on the goal image, the matcher's best K places are registered
-    too and the best one is the match (``ServoStateWrapper``; None: 8 on 3-axis variants, whose e_s
-    comes from the goal registration; 0: off)."""
+    too and the best one is the match (``ServoStateWrapper``; 3-axis variants, whose e_s comes from the
+    goal registration; 0: off)."""
+
+    @classmethod
+    def for_variant(cls, variant: str, **overrides) -> "CollectConfig":
+        """``variant``'s recipe (``RECIPES``), then ``overrides``."""
+        recipe = RECIPES[variant]
+        return cls(**{"variant": variant, "matcher": recipe.matcher, "noise": recipe.noise, "history": recipe.history,
+                      "probe_steps": recipe.probe_steps, "relocalise": recipe.relocalise, **overrides})
 
     @property
     def num_axes(self) -> int:
@@ -62,9 +71,8 @@ class CollectConfig:
     def data_settings(self) -> dict:
         """The settings that define what a recorded frame means (all of them): a resumed collection
         must use the dataset's (``DemoWriter(settings=...)``)."""
-        matcher = self.matcher or default_matcher(self.variant, self.control_mode)
-        return asdict(self) | scale_settings(self.num_axes, self.relocalise) | matcher_settings(matcher) | dict(
-            matcher=matcher, control_mode=self.control_mode or CONTROL_MODES[self.variant])
+        return asdict(self) | scale_settings(self.num_axes, self.relocalise) | dict(
+            matcher=matcher_config(self.matcher).to_record(), control_mode=self.control_mode or CONTROL_MODES[self.variant])
 
 
 PROBE_ACTION = 1.0
@@ -135,7 +143,6 @@ def expert_episodes(seeds: list[int], config: CollectConfig, num_envs: int = 1,
     ``num_envs`` parallel envs, or from ``num_envs`` Ray workers when ``ray_address`` is given
     (``"local"``, ``"auto"`` or ``HOST:PORT``; see ``pipeline.distributed``)."""
     if ray_address is not None:
-        from pipeline.distributed import connect, ray_episodes
 
         connect(ray_address, num_cpus=num_envs)
         expert = partial(make_dart_expert, noise=config.noise, probe_steps=config.probe_steps)

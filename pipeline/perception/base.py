@@ -55,6 +55,9 @@ class TemplateMatcher:
     """Finds a template in images; subclasses implement ``prepare``, ``template_shape`` and ``match_prepared``."""
 
     name: str = "matcher"
+    """Its preset's name where ``make_matcher`` built it (``config.MatcherConfig.name``)."""
+    config: Any = None
+    """The ``config.MatcherConfig`` that ``make_matcher`` built it from (None for one built directly)."""
     estimates_scale: bool = False
     """True if the matcher offers ``match_with_scale`` -> (B, 4) (x, y, score, scale)."""
     uses_context: bool = False

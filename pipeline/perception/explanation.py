@@ -9,6 +9,7 @@ x = (q * stride + w / 2) / enlarge, y = (p * stride + h / 2) / enlarge.
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 TARGET_RADIUS_PX = 4.0
@@ -78,3 +79,9 @@ def place_cell(x: float, y: float, stride: int, size: tuple[int, int], enlarge: 
     module docstring's geometry, inverted and rounded)."""
     cell = [round((coordinate * enlarge - side / 2) / stride) for coordinate, side in ((y, size[0]), (x, size[1]))]
     return tuple(min(max(0, c), n - 1) for c, n in zip(cell, valid))
+
+
+def example_rows(hits: np.ndarray, n_rows: int) -> np.ndarray:
+    """Frames to show: up to half of ``n_rows`` misses (``hits`` (N,) bool False), the rest hits, in order."""
+    misses = np.flatnonzero(~hits)[:n_rows // 2]
+    return np.concatenate([misses, np.flatnonzero(hits)[:n_rows - len(misses)]])

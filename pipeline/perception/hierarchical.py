@@ -56,7 +56,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from pipeline.perception.backbones import BACKBONES, MultiTapExtractor
+from pipeline.perception.backbones import MultiTapExtractor
 from pipeline.perception.base import TemplateContext, TemplateMatcher, as_image_batch
 from pipeline.perception.explanation import MatchExplanation, best_score_near, place_cell
 from pipeline.perception.ncc import CENTRINGS, FeatureMapNCC, TemplateSpectra, refined_peak, stacked_maps
@@ -107,11 +107,6 @@ class Verification:
     separation_px: float = 10.0
     centring: str = "image"
 
-    def setting(self) -> str:
-        """A short record of these settings (datasets and runs store it)."""
-        return (f"{self.candidates},{self.ambiguity},{self.enlarge},{self.margin_px},{self.context_px},"
-                f"{self.separation_px},{self.centring}")
-
 
 PARTS = ("whole", "halves")
 """What each tap correlates: ``"whole"``, the template; ``"halves"``, its top, bottom, left and right
@@ -155,10 +150,6 @@ class LookAlikes:
     weight: float = 0.5
     separation_px: float = 8.0
     parts: str = "whole"
-
-    def setting(self) -> str:
-        """A short record of these settings (datasets and runs store it)."""
-        return f"{self.count},{self.weight},{self.separation_px},{self.parts}"
 
 
 LOOK_ALIKES = LookAlikes()
@@ -242,7 +233,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         how ``prepare_in_context`` explains away look-alikes (None: it is ``prepare``); cascade: the
         ambiguity (runner-up / best place score of the whole template's first pass) up to which that pass's
         match stands (module docstring; None: every frame gets the parts and look-alikes; needs halves or
-        look-alikes to escalate to); name: the matcher's name (default ``hncc_<backbone>``)."""
+        look-alikes to escalate to)."""
         if isinstance(backbone, str):
             if backbone not in HIERARCHIES:
                 raise ValueError(f"no tap hierarchy for {backbone!r}; choose from {sorted(HIERARCHIES)}")
@@ -288,7 +279,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
         """With a cascade: (B,) bool, the images of the last match call (``match_with_places``, which every
         match goes through) that its whole template's pass left to the second pass; None before the first
         call and without a cascade."""
-        self.name = name or f"hncc_{backbone.name.split('{')[0]}"
+        self.name = f"fused_{backbone.name.split('{')[0]}"
 
     @torch.inference_mode()
     def prepare(self, templates: torch.Tensor) -> PreparedTemplates:
@@ -631,26 +622,9 @@ class HierarchicalNCCMatcher(TemplateMatcher):
 
 
 SINGLE_LAYER_VERIFICATION = Verification(centring="window")
-"""How ``verified_single_layer`` verifies: the hncc defaults, with Eq. 1's window means on the crops as
-in the layer's first pass (300 held-out default frames: 95.0 % against 94.7 % with the crops' means)."""
-VERIFIED_BACKBONES = tuple(name for name, backbone in BACKBONES.items() if backbone.depth is not None)
-"""Backbones whose ``cnn_`` layer is fixed (not chosen per template size), so it is one tap."""
-
-
-def verified_single_layer(backbone: str = "mobilenet_v2", **kwargs) -> HierarchicalNCCMatcher:
-    """``cnn_<backbone>_verified``: the paper's matcher ``cnn_<backbone>`` (its one fixed layer,
-    ``BACKBONES[backbone].depth`` blocks, Eq. 1, one template scale), whose ambiguous peaks are matched
-    again at twice the resolution (``SINGLE_LAYER_VERIFICATION``). The first pass is ``cnn_<backbone>``'s
-    (the same hit or miss on all 500 default benchmark frames); only frames whose runner-up place
-    scores above 0.8 of the best change. ``kwargs`` go to ``HierarchicalNCCMatcher`` (device, download)."""
-    if backbone not in VERIFIED_BACKBONES:
-        raise ValueError(f"cnn_{backbone}'s layer depends on the template size; a verified single layer needs a "
-                         f"fixed one: {VERIFIED_BACKBONES}")
-    extractor = MultiTapExtractor.from_torchvision(backbone, (str(BACKBONES[backbone].depth - 1),),
-                                                   download=kwargs.pop("download", False))
-    kwargs.setdefault("verification", SINGLE_LAYER_VERIFICATION)
-    return HierarchicalNCCMatcher(extractor, weights=(1.0,), centrings=("window",), scales=(1.0,),
-                                  name=f"cnn_{backbone}_verified", **kwargs)
+"""How the ``paper_verified`` preset (the paper's one layer as a one-tap fused matcher) verifies: the
+defaults, with Eq. 1's window means on the crops as in the layer's first pass (300 held-out default
+frames: 95.0 % against 94.7 % with the crops' means)."""
 
 
 def _centre_px(row: torch.Tensor, col: torch.Tensor, stride: int, size: tuple,

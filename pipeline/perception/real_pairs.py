@@ -24,6 +24,8 @@ import torch
 from tqdm import tqdm
 
 from pipeline.perception.base import TemplateContext, TemplateMatcher
+from pipeline.perception.explanation import example_rows
+from pipeline.viz import save_match_explanations
 
 IOU_THRESHOLDS = np.linspace(0.0, 1.0, 21)
 FILE_PATTERN = re.compile(r"pair(\d+)_frm([12])_(.+)_(\d+)\.jpg$")
@@ -155,8 +157,6 @@ def explained_pairs(matcher, pairs: list[ImagePair], iou: np.ndarray, path: Path
     rest hits: per pair, the frm1 picture with the template's box and the look-alikes cut out of it, and the
     frm2 image with the matched box, the part that scored it, the true box's centre circled and the best
     score near it (``viz.save_match_explanations``)."""
-    from pipeline.perception.benchmark import example_rows
-    from pipeline.viz import save_match_explanations
 
     hits = iou > 0.5
     rows = [_explained_row(matcher, pairs[index], iou[index])

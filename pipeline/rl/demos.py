@@ -25,18 +25,17 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.data.validate import RUNS_LOG
-from pipeline.perception.servo_state import step_state_size
+from pipeline.servo_state import step_state_size
 from pipeline.rl.buffer import ReplayBuffer
-from pipeline.servo_env import default_matcher
-from pipeline.rl.train import DemoSettingsError
 
-RECORDED_DEFAULTS = dict(variant="default", history=0, scale_source="matcher", hncc_taps="0,4.conv.0,7.conv.0",
-                         hncc_verification="none", relocalise=0)
-"""What a dataset whose run log predates a setting was recorded with (``hncc_taps``: those of
-``hncc_mobilenet_v2`` until its first tap became block 1; ``hncc_verification``: none until
-ambiguous peaks were verified; ``relocalise``: off until it existed)."""
 AT_LEAST = ("history",)
 """Settings whose recorded value may exceed the agent's (``demo_buffer(history=k)`` keeps the last k + 1 steps)."""
+
+
+
+class DemoSettingsError(ValueError):
+    """The demos were recorded with other data settings than the agent's (``check_demo_settings``)."""
+
 
 COLUMNS = ("observation.state", "action", "next.reward", "next.done", "episode_index", "frame_index")
 Actions = Literal["executed", "recorded"]
@@ -62,31 +61,39 @@ def transitions_from_frames(state: np.ndarray, action: np.ndarray, reward: np.nd
             "terminated": terminated[keep].astype(np.float32)}
 
 
-def check_demo_settings(root: str | Path, **expected) -> None:
-    """Refuse demos recorded with other data settings than ``expected`` (e.g. ``variant``, ``history``),
-    as the dataset's run log (``collect_runs.json``) states them; a setting the log predates counts as
-    ``RECORDED_DEFAULTS``'s, and a ``matcher`` it leaves unnamed (None) the recorded variant's
-    ``default_matcher``. A longer recorded ``history`` is fine: ``demo_buffer(history=k)`` keeps the
-    last k + 1 steps of it."""
+def recorded_settings(root: str | Path) -> dict | None:
+    """The data settings the dataset at ``root`` was last recorded with (its ``collect_runs.json``), or None."""
     path = Path(root) / RUNS_LOG
     runs = json.loads(path.read_text()) if path.is_file() else []
-    recorded = next((run["settings"] for run in reversed(runs) if "settings" in run), None)
+    return next((run["settings"] for run in reversed(runs) if "settings" in run), None)
+
+
+def check_demo_settings(root: str | Path, **expected) -> None:
+    """Refuse demos recorded with other data settings than ``expected`` (e.g. ``variant``, ``history``,
+    ``matcher``: a ``MatcherConfig.to_record()``), as the dataset's run log (``collect_runs.json``)
+    states them, naming every differing field; refuse a dataset recorded before matchers were
+    recorded as configurations, with the command that records it again. A longer recorded
+    ``history`` is fine: ``demo_buffer(history=k)`` keeps the last k + 1 steps of it."""
+    recorded = recorded_settings(root)
     if recorded is None:
         return
-    have = {k: recorded.get(k, RECORDED_DEFAULTS.get(k)) for k in expected}
-    if "matcher" in have and have["matcher"] is None:
-        have["matcher"] = default_matcher(recorded.get("variant", RECORDED_DEFAULTS["variant"]),
-                                          recorded.get("control_mode"))
-    wrong = {k: (have[k], v) for k, v in expected.items() if (have[k] < v if k in AT_LEAST else have[k] != v)}
+    variant = recorded.get("variant", "default")
+    if not isinstance(recorded.get("matcher"), dict):
+        raise DemoSettingsError(
+            f"the demos at {root} were recorded before matchers were recorded as configurations (matcher "
+            f"{recorded.get('matcher')!r}); record them again: python scripts/collect_demos.py --variant {variant} "
+            f"--root {root} --overwrite")
+    wrong = {k: (recorded.get(k), v) for k, v in expected.items()
+             if (recorded.get(k, -1) < v if k in AT_LEAST else recorded.get(k) != v)}
     if wrong:
+        differing = [f"{k} {old!r} (demos) vs {new!r} (agent)" for k, (old, new) in wrong.items() if k != "matcher"]
+        if "matcher" in wrong:
+            old, new = wrong["matcher"]
+            differing += [f"matcher.{k} {old.get(k)!r} (demos) vs {new.get(k)!r} (agent)"
+                          for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
         raise DemoSettingsError(f"the demos at {root} were recorded with other settings than this agent's: "
-                         + ", ".join(f"{k} {old!r} (demos) vs {new!r} (agent)" for k, (old, new) in wrong.items())
-                         + "; record demos with the same --variant, --matcher and --relocalise and at least this --history (collect_demos.py"
-                         + ("; demos of a 3-axis variant recorded before the goal-image scale error must be "
-                            "recorded again" if "scale_source" in wrong else "")
-                         + ("; demos recorded with another hncc matcher (its taps or its verification of "
-                            "ambiguous peaks) must be recorded again" if any(k.startswith("hncc_") for k in wrong) else "")
-                         + "), or train with theirs")
+                                + "; ".join(differing) + ". Record demos with this agent's --variant, --matcher, "
+                                "--relocalise and at least its --history (collect_demos.py), or train with theirs")
 
 
 def demo_buffer(root: str | Path, repo_id: str | None = None, capacity: int | None = None,

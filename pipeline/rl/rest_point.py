@@ -14,7 +14,7 @@ the threshold, "at the goal, stop":
 
 Errors are normalised (pixels / 128, image x right, y down; e_s a log scale ratio), as in s(t).
 The state entries involved are ``SACConfig.error_dims`` and ``SACConfig.previous_action_dims``
-(``pipeline.perception.servo_state.state_layout``).
+(``pipeline.servo_state.state_layout``).
 """
 
 import torch

@@ -40,13 +40,15 @@ from tqdm import tqdm
 
 from pipeline.evaluation import (EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate, replay_recorded,
                                  save_action_picture, save_failure_pictures)
-from pipeline.perception import MatcherName, matcher_settings
-from pipeline.perception.servo_state import scale_settings, state_layout
+from pipeline.perception.config import MatcherPreset, matcher_config
+from pipeline.servo_state import scale_settings, state_layout
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
+from pipeline.rl.demos import DemoSettingsError, check_demo_settings, demo_buffer
 from pipeline.rl.drq import PixelConfig, PixelSACAgent
 from pipeline.rl.sac import SACAgent, SACConfig
 from pipeline.rollout import Episode, Step, run_episodes
-from pipeline.servo_env import default_matcher, make_servo_env
+from pipeline.recipes import RECIPES, demos_root
+from pipeline.servo_env import make_servo_env
 from pipeline.viz import save_training_plots
 from tasks import Variant
 from tasks.visual_servo import variant_action_dim
@@ -69,25 +71,14 @@ def sac_config_for_env(sac: SACConfig, env, history: int, **overrides) -> SACCon
                    previous_action_dims=previous_action_dims, **overrides)
 
 
-VARIANT_WARMSTART = {"realistic": dict(prior_weight=2.5, previous_action_noise=0.5)}
-"""Warm-start settings that differ by variant (``WarmStartConfig`` fields left at None). On the
-realistic scenes they halved the fine-tuned servo's median final error (0.48-0.59 against 0.80-1.11
-px over 3 seeds) and narrowed its success's spread over seeds (88-92 against 80-96 %; docs/design.md,
-"Stop 23: fine-tuning on the realistic scenes"); elsewhere they are 0, so the default task's runs are unchanged."""
-
-
 WARMSTART_FIELDS = {"bc_weight": "td3_bc_weight", "goal_rest_weight": "goal_rest_weight",
                     "prior_weight": "prior_weight", "previous_action_noise": "previous_action_noise"}
 """Each ``SACConfig`` field that the warm start sets, and the ``WarmStartConfig`` field that sets it."""
 
 
-def warmstart_overrides(warmstart: "WarmStartConfig", variant: str) -> dict:
-    """The ``SACConfig`` fields that ``warmstart`` sets on ``variant`` (None fields: ``VARIANT_WARMSTART``, else 0)."""
-    overrides = {}
-    for sac_field, name in WARMSTART_FIELDS.items():
-        value = getattr(warmstart, name)
-        overrides[sac_field] = VARIANT_WARMSTART.get(variant, {}).get(name, 0.0) if value is None else value
-    return overrides
+def warmstart_overrides(warmstart: "WarmStartConfig") -> dict:
+    """The ``SACConfig`` fields that ``warmstart`` sets."""
+    return {sac_field: getattr(warmstart, name) for sac_field, name in WARMSTART_FIELDS.items()}
 
 
 def shadowed_sac_options(sac: SACConfig) -> list[str]:
@@ -106,10 +97,6 @@ class ResumeMismatchError(ValueError):
     """A resume asked for settings other than the run's."""
 
 
-class DemoSettingsError(ValueError):
-    """The demos were recorded with other data settings than the agent's (``demos.check_demo_settings``)."""
-
-
 @dataclass
 class WarmStartConfig:
     """What ``bc_warmstart`` adds to SAC (the pretraining step counts are ``SACConfig.bc_steps`` and
@@ -126,45 +113,47 @@ class WarmStartConfig:
     ``SACConfig.goal_rest_weight``; 0: off): the actor must command no motion at the goal at rest.
     Eq. 4 pays nothing below the threshold, and without the term fine-tuning let the servo's final
     error grow 2-3x over BC's (docs/design.md, "Fine-tuning precision")."""
-    prior_weight: float | None = None
-    """Weight of the prior term (becomes ``SACConfig.prior_weight``; 0: off; None: 2.5 on the
-    realistic variant, 0 elsewhere): the actor's action on the online samples of each batch is pulled
-    to the BC actor's, where the TD3+BC term does not reach and the critic's action gradient is noise."""
-    previous_action_noise: float | None = None
+    prior_weight: float = RECIPES["default"].prior_weight
+    """Weight of the prior term (becomes ``SACConfig.prior_weight``; 0: off; the realistic recipe's
+    2.5): the actor's action on the online samples of each batch is pulled to the BC actor's, where
+    the TD3+BC term does not reach and the critic's action gradient is noise."""
+    previous_action_noise: float = RECIPES["default"].previous_action_noise
     """Std of the noise on a(t-1) in the actor's training states (becomes
-    ``SACConfig.previous_action_noise``; 0: off; None: 0.5 on the realistic variant, 0 elsewhere),
-    so the clone follows the error rather than repeating its last action."""
+    ``SACConfig.previous_action_noise``; 0: off; the realistic recipe's 0.5), so the clone follows the
+    error rather than repeating its last action."""
 
 
 @dataclass
 class TrainConfig:
+    """One training run. The defaults are the default variant's recipe; ``for_variant`` gives another
+    variant's (``pipeline.recipes.RECIPES``)."""
+
     out: Path | None = None
     """Run directory: checkpoint.pt, agent.pt, agent_bc.pt, config.json, CSV logs, plots
-    (None: runs/<warm|scratch|pixels>_seed<seed>)."""
+    (None: runs/<variant>_<warm|scratch|pixels>_seed<seed>)."""
     agent: Agent = "state"
     """``state``: SAC on the matcher state s(t); ``pixels``: end-to-end pixel SAC (DrQ-style conv
     encoder on the wrist and goal images plus a(t-1); ``matcher`` is then unused; cheaper with
     ``--sac.utd-ratio 1``, see docs/design.md "Perception ablation")."""
     bc_warmstart: bool = False
     """Pretrain actor (BC) and critic on ``demos`` first, then mix demos into every batch (state agent only)."""
-    demos: Path | None = Path("datasets/ur5e_servo_demos")
+    demos: Path | None = Path(demos_root("default"))
     """LeRobot dataset from collect_demos.py (read with ``bc_warmstart`` only)."""
-    online_episodes: int = 100
+    online_episodes: int = RECIPES["default"].online_episodes
     """Online training episodes (training episode i uses seed TRAIN_SEED_OFFSET + i)."""
     seed: int = 0
     """Seed of the networks and of all sampling."""
-    matcher: MatcherName | None = None
-    """Matcher producing the state s(t) (None: cnn_mobilenet_v2 for 2-axis actions, hncc_mobilenet_v2
-    for 3-axis ones)."""
+    matcher: MatcherPreset = RECIPES["default"].matcher
+    """Matcher preset producing the state s(t) (``perception.config.PRESETS``)."""
     variant: Variant = "default"
     """Task variant (``tasks.VARIANTS``)."""
-    history: int = 0
+    history: int = RECIPES["default"].history
     """Past per-step states stacked into the policy state (``ServoStateWrapper``); demos must have
-    been recorded with the same (collect_demos.py --history)."""
-    relocalise: int | None = None
+    been recorded with at least as many (collect_demos.py --history)."""
+    relocalise: int = RECIPES["default"].relocalise
     """Where the match registers weakly on the goal image, register the matcher's best K places too
-    and take the best one (``ServoStateWrapper``; None: 8 on 3-axis variants, whose e_s comes from the
-    goal registration; 0: off); demos must have been recorded with the same."""
+    and take the best one (``ServoStateWrapper``; 3-axis variants, whose e_s comes from the goal
+    registration; 0: off); demos must have been recorded with the same."""
     num_distractors: int = 4
     """Distractor objects per scene."""
     num_envs: int = 1
@@ -191,18 +180,29 @@ class TrainConfig:
     def __post_init__(self):
         if self.out is None:
             kind = "warm" if self.bc_warmstart else "pixels" if self.agent == "pixels" else "scratch"
-            self.out = Path("runs") / f"{kind}_seed{self.seed}"
-        if self.matcher is None:
-            self.matcher = default_matcher(self.variant)
+            self.out = Path("runs") / f"{self.variant}_{kind}_seed{self.seed}"
+
+    @classmethod
+    def for_variant(cls, variant: str, **overrides) -> "TrainConfig":
+        """``variant``'s recipe (``RECIPES``), then ``overrides``."""
+        recipe = RECIPES[variant]
+        return cls(**{"variant": variant, "matcher": recipe.matcher, "history": recipe.history,
+                      "relocalise": recipe.relocalise, "online_episodes": recipe.online_episodes,
+                      "demos": Path(demos_root(variant)),
+                      "warmstart": WarmStartConfig(prior_weight=recipe.prior_weight,
+                                                   previous_action_noise=recipe.previous_action_noise),
+                      "sac": SACConfig(mount_features=recipe.mount_features,
+                                       mount_rotation_augment=recipe.mount_rotation_augment), **overrides})
 
 
 def run_settings(cfg: TrainConfig) -> dict:
     """``cfg`` as a flat JSON-like dict (``sac.*`` and ``warmstart.*`` nested fields, paths absolute),
-    without ``out``; 3-axis variants add the state's ``scale_source`` and hncc matchers their taps
-    (``matcher_settings``), so that a run trained on another state is not resumed."""
+    without ``out``, the matcher as its full configuration (``MatcherConfig.to_record``) and, on 3-axis
+    variants, the state's ``scale_source``, so that a run trained on another state is not resumed."""
     flat = json.loads(json.dumps(asdict(cfg), default=str))
     flat.pop("out")
-    flat |= scale_settings(variant_action_dim(cfg.variant), cfg.relocalise) | matcher_settings(cfg.matcher)
+    flat |= scale_settings(variant_action_dim(cfg.variant), cfg.relocalise)
+    flat["matcher"] = matcher_config(cfg.matcher).to_record()
     if cfg.demos is not None:
         flat["demos"] = str(Path(cfg.demos).resolve())
     nested = ("sac", "warmstart")
@@ -270,10 +270,9 @@ def train(cfg: TrainConfig) -> dict:
     state = load_checkpoint(checkpoint) if checkpoint.exists() else None
     changes = _resume_changes(cfg, state) if state is not None else {}  # a resume lists every changed setting
     if cfg.bc_warmstart:  # refuse demos of other settings before anything is built or written
-        from pipeline.rl.demos import check_demo_settings  # imports lerobot: only when needed
-        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history, matcher=cfg.matcher,
-                            **scale_settings(variant_action_dim(cfg.variant), cfg.relocalise),
-                            **matcher_settings(cfg.matcher))
+        check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history,
+                            matcher=matcher_config(cfg.matcher).to_record(),
+                            **scale_settings(variant_action_dim(cfg.variant), cfg.relocalise))
     cfg.out.mkdir(parents=True, exist_ok=True)
     horizon = {} if cfg.max_episode_steps is None else {"max_episode_steps": cfg.max_episode_steps}
     pixels = cfg.agent == "pixels"
@@ -283,7 +282,7 @@ def train(cfg: TrainConfig) -> dict:
     env = make_servo_env(cfg.matcher, num_envs=cfg.num_envs, **env_kwargs)
     eval_env = env if cfg.num_envs == 1 else make_servo_env(cfg.matcher, **env_kwargs)
     sac_cfg = sac_config_for_env(cfg.sac, env, cfg.history, seed=cfg.seed,
-                                 **(warmstart_overrides(cfg.warmstart, cfg.variant) if cfg.bc_warmstart else {}))
+                                 **(warmstart_overrides(cfg.warmstart) if cfg.bc_warmstart else {}))
     if pixels:
         sac_cfg = replace(sac_cfg, obs_dim=sac_cfg.obs_dim + cfg.pixels.feature_dim)
     agent_class = PixelSACAgent if pixels else SACAgent
@@ -304,7 +303,6 @@ def train(cfg: TrainConfig) -> dict:
         generator = torch.Generator().manual_seed(cfg.seed)
     sampler = online
     if cfg.bc_warmstart:
-        from pipeline.rl.demos import demo_buffer
         # executed actions: consistent (s, a, s') for the critic; BC learns the clean expert labels
         demos = demo_buffer(cfg.demos, history=cfg.history)
         if not logs["warmstart"]:

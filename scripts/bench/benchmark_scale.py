@@ -41,7 +41,7 @@ from tqdm import tqdm  # noqa: E402
 import tasks  # noqa: E402
 from pipeline.perception import SCALE_MATCHER, make_matcher  # noqa: E402
 from pipeline.perception.goal_registration import GoalRegistration, RegistrationCurve  # noqa: E402
-from pipeline.perception.servo_state import SCALE_SOURCES  # noqa: E402
+from pipeline.servo_state import SCALE_SOURCES  # noqa: E402
 from pipeline.viz import save_registration_views  # noqa: E402
 from tasks.ur5e import HOME_CAMERA_HEIGHT  # noqa: E402
 

@@ -38,7 +38,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-from pipeline.perception.servo_state import HALF_IMAGE_PX  # noqa: E402
+from pipeline.servo_state import HALF_IMAGE_PX  # noqa: E402
 from pipeline.rl.demos import demo_buffer  # noqa: E402
 from pipeline.rl.rest_point import gain_at_rest, rest_error  # noqa: E402
 from pipeline.rl.sac import SACAgent  # noqa: E402

@@ -29,9 +29,10 @@ from tqdm import tqdm
 import tasks
 from pipeline.perception import DeepNCCMatcher, TemplateMatcher
 from pipeline.perception.base import TemplateContext
-from pipeline.perception.servo_state import goal_contexts
+from pipeline.servo_state import goal_contexts
 from pipeline.rollout import run_episode
 from pipeline.stats import wilson_interval
+from pipeline.viz import save_match_explanations
 
 MAX_RANDOM_STEPS = 10
 THROUGHPUT_BATCH = 32
@@ -334,18 +335,11 @@ def _rate_and_ms(part: dict) -> str:
     return "" if not part["n"] else f", match rate {100 * part['match_rate']:.1f} %, median {part['ms_per_match']:.1f} ms"
 
 
-def example_rows(hits: np.ndarray, n_rows: int) -> np.ndarray:
-    """Frames to show: up to half of ``n_rows`` misses (``hits`` (N,) bool False), the rest hits, in order."""
-    misses = np.flatnonzero(~hits)[:n_rows // 2]
-    return np.concatenate([misses, np.flatnonzero(hits)[:n_rows - len(misses)]])
-
-
 def explained_grid(matcher, frames: Frames, predictions: np.ndarray, path: Path, n_rows: int = 6) -> None:
     """PNG of an NCC matcher's ``explain`` on up to half misses, the rest hits of ``predictions``
     ((N, 3) x, y, score px): per frame, the look-alikes cut out of the goal picture, the part of the
     template that scored the match and the best score near the target's centroid
     (``viz.save_match_explanations``)."""
-    from pipeline.viz import save_match_explanations
 
     hits = hits_of(predictions, frames)
     rows = []

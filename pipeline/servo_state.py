@@ -20,7 +20,7 @@ error, after gamma: s(t) = (e_x, e_y, gamma, e_s, a(t-1)) with
                                          goal image; e_s < 0: the target looks smaller than at the
                                          goal, i.e. the camera is farther away
 
-which needs a matcher that estimates scale (``estimates_scale``, e.g. ``hncc_mobilenet_v2``). Where
+which needs a matcher that estimates scale (``estimates_scale``, e.g. the ``scale`` preset). Where
 sigma comes from is ``scale_source``: ``"goal_registration"`` (the default) registers the wrist image
 on the goal image about the matched centres (``goal_registration.GoalRegistration``: then sigma* = 1,
 and e_s is the matcher's where the registration cannot be made, the target near the image border);
@@ -58,7 +58,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from pipeline.perception import DEFAULT_MATCHER, SCALE_MATCHER, SCALE_MATCHERS, TemplateMatcher, make_matcher
+from pipeline.perception import DEFAULT_MATCHER, PRESETS, TemplateMatcher, make_matcher
 from pipeline.perception.base import TemplateContext
 from pipeline.perception.goal_registration import GoalRegistration
 from tasks.visual_servo import TEMPLATE_BOX
@@ -94,15 +94,17 @@ def default_relocalise(action_dim: int, scale_source: str = DEFAULT_SCALE_SOURCE
     return RELOCALISE_PLACES if action_dim == SCALE_ACTION_DIM and scale_source == "goal_registration" else 0
 
 
-def scale_matcher_problem(action_dim: int, matcher: str | None, estimates_scale: bool | None = None) -> str | None:
-    """Why matcher ``matcher`` (a name; None: the variant's default, which fits) cannot give the state
-    of an ``action_dim``-axis action, or None where it can. ``estimates_scale``: whether it estimates
-    scale (None: judged by name, ``SCALE_MATCHERS``)."""
-    fits = matcher in SCALE_MATCHERS if estimates_scale is None else estimates_scale
-    if action_dim != SCALE_ACTION_DIM or matcher is None or fits:
+SCALE_PRESETS = tuple(name for name, config in PRESETS.items() if config.estimates_scale)
+"""The matcher presets that estimate scale, as a 3-axis state's e_s needs."""
+
+
+def scale_matcher_problem(action_dim: int, name: str, estimates_scale: bool) -> str | None:
+    """Why matcher ``name`` (``estimates_scale``: whether it does) cannot give the state of an
+    ``action_dim``-axis action, or None where it can."""
+    if action_dim != SCALE_ACTION_DIM or estimates_scale:
         return None
     return (f"a {SCALE_ACTION_DIM}-axis action (v_z) puts the scale error in the state, which needs a matcher that "
-            f"estimates scale {SCALE_MATCHERS}; {matcher!r} does not: leave --matcher out (default {SCALE_MATCHER!r})")
+            f"estimates scale ({', '.join(SCALE_PRESETS)}); {name!r} does not")
 
 
 def relocalise_problem(action_dim: int, scale_source: str, relocalise: int | None) -> str | None:
@@ -201,7 +203,7 @@ class ServoStateWrapper(gym.Wrapper):
         problem = relocalise_problem(self.action_dim, scale_source, relocalise)
         if problem is None and relocalise and not hasattr(self.matcher, "match_with_places"):
             problem = (f"relocalise={relocalise} needs a matcher that returns its best places (match_with_places: "
-                       f"hncc_mobilenet_v2), not {self.matcher.name!r}; 0 turns it off")
+                       f"the fused presets: {SCALE_PRESETS}), not {self.matcher.name!r}; 0 turns it off")
         if problem:
             raise ValueError(problem)
         self.relocalise = relocalise
