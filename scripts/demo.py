@@ -25,7 +25,6 @@ import evaluate as evaluate_script  # noqa: E402
 import tyro  # noqa: E402
 
 from pipeline.evaluation import final_error_table, markdown_table  # noqa: E402
-from pipeline.rl.sac import Reward, SACConfig  # noqa: E402
 from pipeline.rl.train import TrainConfig, train  # noqa: E402
 
 
@@ -41,8 +40,6 @@ class DemoArgs:
     """Held-out episodes per controller."""
     seed: int = 0
     """Seed of the demos and of the training runs."""
-    reward: Reward = "paper"
-    """The critics' reward (``SACConfig.reward``): paper (Eq. 4) or precision."""
     skip_scratch: bool = False
     """Leave out SAC from scratch (saves ~7 min)."""
     verbose: bool = False
@@ -59,16 +56,14 @@ def main(argv=None):
 
     print("== 1/4 expert demonstrations")
     demos = args.out / "demos"
-    collection = collect_demos.main(["--episodes", str(args.demos), "--root", str(demos), "--noise", "0.3",
-                                     "--seed", str(args.seed)])
+    collection = collect_demos.main(["--episodes", str(args.demos), "--root", str(demos), "--seed", str(args.seed)])
     runs = {"warm": True} | ({} if args.skip_scratch else {"scratch": False})
     trained = {}
     for name, warm in runs.items():
         print(f"== 2/4 SAC ({'BC warm start' if warm else 'from scratch'})")
         trained[name] = train(TrainConfig(out=args.out / name, bc_warmstart=warm, demos=demos if warm else None,
                                           online_episodes=args.online_episodes, seed=args.seed, eval_every=10,
-                                          eval_episodes=10, final_eval_episodes=args.eval_episodes,
-                                          sac=SACConfig(reward=args.reward)))
+                                          eval_episodes=10, final_eval_episodes=args.eval_episodes))
     print("== 3/4 evaluation")
     checkpoints = [f"bc_only={args.out / 'warm' / 'agent_bc.pt'}", f"bc_sac={args.out / 'warm' / 'agent.pt'}"]
     if "scratch" in trained:

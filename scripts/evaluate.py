@@ -23,7 +23,7 @@ matcher state, and the true pixel error) to --out, and on 3-axis variants with t
 registration registration_NAME.png (what the registration compared at the first episode's first,
 first relocalised and last steps). Up to --explain-failures failed episodes per controller (not
 ``random``) are run again with their images recorded: failed_NAME_SEED.png (a servo strip with the
-first step whose match was lost) and, for matchers that explain their matches (cnn_*, hncc_*) on
+first step whose match was lost) and, for matchers that explain their matches (the deep presets) on
 tasks with a goal image, explained_NAME_SEED.png (the look-alikes cut out of the goal picture, the part
 of the template that scored the match and the best score near the true target, at that step and the
 last). Each re-run costs one more episode.

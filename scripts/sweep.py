@@ -1,7 +1,7 @@
 """Train over seeds and variants, one run directory each, and gather the results into one table.
 
-    python scripts/sweep.py --seeds 0 1 2 --bc-warmstart --demos datasets/ur5e_servo_demos --out runs/sweep
-    python scripts/sweep.py --seeds 0 1 2 --ray auto --bc-warmstart --demos datasets/ur5e_servo_demos
+    python scripts/sweep.py --seeds 0 1 2 --bc-warmstart --demos datasets/default_demos --out runs/sweep
+    python scripts/sweep.py --seeds 0 1 2 --ray auto --bc-warmstart --demos datasets/default_demos
 
 Run ``<out>/<variant>_seed<S>/`` is a normal train_sac.py run directory. Without ``--ray`` the runs
 go one after another here; with ``--ray`` each is a Ray task (one CPU) on any node, trained in a

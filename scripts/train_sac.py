@@ -75,12 +75,8 @@ def parse_args(argv=None) -> TrainConfig:
         (bool(shadowed), "--bc-warmstart sets these SAC options itself: " + "; ".join(shadowed)),
         (args.sac.mount_features and args.history < 1,
          "--sac.mount-features reads the camera mount from a history: pass --history 1 or more (4 is measured)"),
-        (args.agent == "pixels" and (args.sac.mount_features or args.sac.mount_rotation_augment
-                                     or args.sac.image_rotation_augment),
-         "--agent pixels has no matcher state: drop --sac.mount-features / --sac.*-rotation-augment"),
-        (args.sac.image_rotation_augment and args.variant in UNCALIBRATED_VARIANTS,
-         f"--sac.image-rotation-augment assumes a calibrated camera, and --variant {args.variant} hides its mount: "
-         "use --sac.mount-rotation-augment"),
+        (args.agent == "pixels" and (args.sac.mount_features or args.sac.mount_rotation_augment),
+         "--agent pixels has no matcher state: drop --sac.mount-features / --sac.mount-rotation-augment"),
         (relocalise is not None, f"--variant {args.variant} --relocalise {args.relocalise}: {relocalise}"),
         (matcher is not None, f"--variant {args.variant} --matcher {args.matcher}: {matcher}"),
         (uncalibrated and args.agent == "state" and args.history < 1,

@@ -115,8 +115,6 @@ def test_pixel_agent_checkpoint_round_trip_and_refusals(tmp_path):
     with pytest.raises(ValueError, match="give it a ReplayBuffer made with image_shape"):
         agent.update(ReplayBuffer.from_arrays(torch.zeros(4, 2), torch.zeros(4, 2), torch.zeros(4),
                                               torch.zeros(4, 2), torch.zeros(4)))
-    with pytest.raises(ValueError, match="reward 'precision' reads the matcher error"):
-        PixelSACAgent(SACConfig(obs_dim=52, reward="precision"), PixelConfig())
     with pytest.raises(ValueError, match="read the matcher errors"):
         PixelSACAgent(SACConfig(obs_dim=52, mount_rotation_augment=True), PixelConfig())
     with pytest.raises(NotImplementedError, match="no warm start"):

@@ -11,10 +11,10 @@ import torch
 import torchvision
 from torch import nn
 
-from pipeline.perception import MATCHER_NAMES, DeepNCCMatcher, HierarchicalNCCMatcher, make_matcher
+from pipeline.perception import PRESET_NAMES, PRESETS, DeepNCCMatcher, HierarchicalNCCMatcher, MatcherConfig, make_matcher
 from pipeline.perception.backbones import (BACKBONES, FeatureExtractor, MultiTapExtractor, _row_bands, choose_layer,
                                            layer_geometries, tap_geometry)
-from pipeline.perception.hierarchical import PART_NAMES, LookAlikes, Verification
+from pipeline.perception.hierarchical import CASCADE, LOOK_ALIKES, PART_NAMES, PART_VERIFICATIONS, LookAlikes, Verification
 from pipeline.perception.ncc import FeatureMapNCC, TemplateSpectra, ncc_map, refined_peak, stacked_maps
 from pipeline.perception.threads import map_on_threads
 from pipeline.perception.weights import (MOBILENET_V2_FILE, MissingWeightsError, checkpoint_path, has_expected_hash,
@@ -42,6 +42,10 @@ def identity_extractor() -> FeatureExtractor:
     return FeatureExtractor(nn.Identity(), stride=1, receptive_field=1, pixel_mean=(0, 0, 0), pixel_std=(1 / 255,) * 3)
 
 
+HALVES = PRESETS["scale"].replace(parts="halves", verification=PART_VERIFICATIONS["halves"])
+"""The scale preset scoring the template's best half (what ``robust`` is without look-alikes)."""
+
+
 @pytest.fixture(scope="module")
 def cnn() -> DeepNCCMatcher:
     seed_mobilenet_v2()
@@ -51,13 +55,13 @@ def cnn() -> DeepNCCMatcher:
 @pytest.fixture(scope="module")
 def hncc() -> HierarchicalNCCMatcher:
     seed_mobilenet_v2()
-    return make_matcher("hncc_mobilenet_v2")
+    return make_matcher("scale")
 
 
 @pytest.fixture(scope="module")
 def halves() -> HierarchicalNCCMatcher:
     seed_mobilenet_v2()
-    return make_matcher("hncc_mobilenet_v2_halves")
+    return make_matcher(HALVES)
 
 
 # ---------------------------------------------------------------- NCC (Eq. 1)
@@ -415,9 +419,10 @@ def test_hncc_verification_equals_a_pass_over_the_whole_image_at_its_resolution(
 
 
 def test_verified_cnn_first_pass_is_the_paper_matcher_s_and_leaves_a_clear_peak_alone(cnn):
-    verified = make_matcher("cnn_mobilenet_v2_verified")
-    first_pass = make_matcher("cnn_mobilenet_v2_verified", verification=None)
-    assert verified.name == "cnn_mobilenet_v2_verified" and not verified.estimates_scale  # one scale: sigma is 1
+    verified = make_matcher("paper_verified")
+    first_pass = make_matcher(PRESETS["paper_verified"].replace(verification=None))
+    assert verified.name == "paper_verified" and not verified.estimates_scale  # one scale: sigma is 1
+    assert verified.verification is not None and first_pass.verification is None
     for seed in (4, 5):
         image = textured_scene(seed)
         images, template = torch.from_numpy(image)[None], torch.from_numpy(image[101:133, 150:182].copy())[None]
@@ -434,19 +439,17 @@ def test_verified_cnn_finds_the_exact_copy_where_the_paper_matcher_takes_the_blu
     image, template = torch.from_numpy(image)[None], torch.from_numpy(template)[None]
     coarse = cnn.match_batch(image, cnn.prepare(template))[0]
     assert abs(coarse[0] - 166) < 2 and abs(coarse[1] - 186) < 2  # the blurred copy's centre
-    verified = make_matcher("cnn_mobilenet_v2_verified")
+    verified = make_matcher("paper_verified")
     found = verified.match_batch(image, verified.prepare(template))[0]
     assert abs(found[0] - x) < 1 and abs(found[1] - y) < 1
 
 
-def test_a_verified_cnn_needs_a_backbone_with_a_fixed_layer():
-    from pipeline.perception.hierarchical import verified_single_layer
-
-    with pytest.raises(ValueError, match="layer depends on the template size"):
-        verified_single_layer("vgg16")
+def test_the_verified_preset_taps_the_paper_s_fixed_layer_and_the_paper_preset_is_not_verified():
+    assert PRESETS["paper_verified"].taps == (str(BACKBONES["mobilenet_v2"].depth - 1),)  # the paper layer's block
+    assert PRESETS["paper_verified"].scales == PRESETS["paper"].scales == (1.0,)
     with pytest.raises(ValueError, match="unknown matcher 'cnn_vgg16_verified'"):
         make_matcher("cnn_vgg16_verified")
-    assert type(make_matcher("cnn_mobilenet_v2")) is DeepNCCMatcher  # the default task's matcher is not verified
+    assert type(make_matcher("paper")) is DeepNCCMatcher  # the default task's matcher is not verified
 
 
 def half_hidden_scene(seed: int, side: str) -> tuple[np.ndarray, np.ndarray]:
@@ -479,7 +482,8 @@ def test_hncc_halves_finds_a_half_hidden_target_where_the_whole_template_takes_a
 def test_hncc_halves_finds_whole_targets_and_their_scale(halves):
     from pipeline.perception.hierarchical import template_parts
 
-    assert halves.name == "hncc_mobilenet_v2_halves" and halves.estimates_scale
+    assert halves.name == HALVES.name == "robust(look_alikes=None)" and halves.config == HALVES
+    assert halves.parts == "halves" and halves.estimates_scale
     features = torch.zeros(1, 2, 5, 4)
     assert [(tuple(part.shape[-2:]), offset) for part, offset in template_parts(features, "halves")] == [
         ((2, 4), (0, 0)), ((3, 4), (2, 0)), ((5, 2), (0, 0)), ((5, 2), (0, 2))]
@@ -510,12 +514,9 @@ def test_hncc_halves_verify_five_places_and_find_the_exact_copy_behind_three_loo
     """On the first grid the exact copy is the 4th or 5th place here: 3 verified places (hncc's
     number) take a blurred copy, the halves' 5 find it. On other scenes of ``look_alike_crowd`` both
     find it, or both take a copy."""
-    from pipeline.perception import matcher_settings
-    from pipeline.perception.hierarchical import PART_VERIFICATIONS
-
     assert halves.verification == PART_VERIFICATIONS["halves"] and halves.verification.candidates == 5
-    assert matcher_settings("hncc_mobilenet_v2_halves")["hncc_verification"].startswith("5,")
-    assert matcher_settings("hncc_mobilenet_v2")["hncc_verification"].startswith("3,")  # the chain's hncc is unchanged
+    assert halves.config.to_record()["verification"]["candidates"] == 5
+    assert PRESETS["scale"].to_record()["verification"]["candidates"] == 3  # the scale preset's is unchanged
     image, template = look_alike_crowd(seed, blur)
     three = HierarchicalNCCMatcher(halves.extractor, halves.weights, halves.centrings, parts="halves",
                                    verification=Verification(candidates=3))
@@ -548,14 +549,16 @@ def test_look_alikes_seen_in_the_template_s_picture_are_explained_away(hncc, see
     explains its own place better than the template does, and the target wins. Without the
     picture (``prepare``) the matcher is hncc, bit for bit. On other seeds of this scene both
     find the target, or both take the look-alike."""
-    from pipeline.perception import matcher_settings
+    from dataclasses import asdict
+
     from pipeline.perception.base import TemplateContext
     from pipeline.servo_state import goal_contexts
 
-    look_alikes = make_matcher("hncc_mobilenet_v2_lookalikes")
+    look_alikes = make_matcher(PRESETS["scale"].replace(look_alikes=LOOK_ALIKES))
     assert look_alikes.uses_context and not hncc.uses_context
-    assert matcher_settings("hncc_mobilenet_v2_lookalikes")["hncc_look_alikes"] == look_alikes.look_alikes.setting()
-    assert "hncc_look_alikes" not in matcher_settings("hncc_mobilenet_v2")
+    assert look_alikes.config.needs_context and not hncc.config.needs_context
+    assert look_alikes.config.to_record()["look_alikes"] == asdict(look_alikes.look_alikes) == asdict(LOOK_ALIKES)
+    assert PRESETS["scale"].to_record()["look_alikes"] is None
     picture, image, template = look_alike_in_picture(seed, noise)
     x, y, _ = hncc.match(image, template)
     assert abs(x - 186) < 3 and abs(y - 56) < 3
@@ -591,7 +594,7 @@ def test_explain_shows_the_look_alikes_cut_out_and_adds_up_to_the_match_score(tm
 
     from pipeline.viz import save_match_explanations
 
-    matcher = make_matcher("hncc_mobilenet_v2_halves_lookalikes", verification=None)
+    matcher = make_matcher(PRESETS["robust"].replace(verification=None))
     picture, image, template = look_alike_in_picture(2, 15)
     prepared = matcher.prepare_in_context(torch.from_numpy(template)[None], goal_contexts(torch.from_numpy(picture)[None]))
     explanation = matcher.explain(torch.from_numpy(image)[None], prepared)
@@ -648,7 +651,7 @@ def test_benchmark_misses_are_sorted_by_the_target_s_score_against_the_match_s(h
     assert causes["target_off_grid"] == 1 and causes["near_tie"] + causes["clear"] == 1
     assert causes["verification_moved"] == 0 and causes["margin_median"] > 0.05
     assert sum(causes[c] for c in MISS_CAUSES) == 2
-    assert "| hncc_mobilenet_v2 | 1 | 0 |" in miss_causes_table({"hncc_mobilenet_v2": {"miss_causes": causes}})
+    assert "| scale | 1 | 0 |" in miss_causes_table({"scale": {"miss_causes": causes}})
     hit = predictions.copy()
     hit[:, :2] = [76.0, 166.0]  # a hit is not a miss
     assert miss_causes(hncc, frames, hit)["target_off_grid"] == 1 and miss_causes(hncc, frames, hit)["near_tie"] == 0
@@ -659,11 +662,10 @@ def test_cascade_keeps_the_whole_template_s_clear_match_and_escalates_a_near_tie
     is hncc's unverified one, bit for bit; where a half-hidden target and a blurred look-alike tie, the frame
     goes on to the halves (no picture here, so no look-alikes) and finds the target. A batch mixing both
     decides each image as alone; explanations and ``last_escalated`` say which pass decided."""
-    from pipeline.perception import matcher_settings
-
-    cascade = make_matcher("hncc_mobilenet_v2_halves_lookalikes_cascade")
-    assert cascade.cascade == 0.7 and matcher_settings(cascade.name)["hncc_cascade"] == "0.7"
-    assert "hncc_cascade" not in matcher_settings("hncc_mobilenet_v2_halves_lookalikes")
+    cascade = make_matcher("robust_cascade")
+    assert cascade.cascade == CASCADE == 0.7 and cascade.config.to_record()["cascade"] == 0.7
+    assert PRESETS["robust"].to_record()["cascade"] is None
+    assert cascade.config == PRESETS["robust"].replace(cascade=CASCADE)  # robust behind the first pass
     unverified = HierarchicalNCCMatcher(hncc.extractor, hncc.weights, hncc.centrings, verification=None)
     clear = textured_scene(4)
     clear_template = clear[101:133, 150:182].copy()
@@ -698,7 +700,8 @@ def test_cascade_keeps_the_whole_template_s_clear_match_and_escalates_a_near_tie
 
 def test_a_zero_weight_leaves_its_tap_out_and_the_pass_stops_before_it(hncc):
     """hncc at one scale with block 7's weight 0 matches as a matcher built on blocks 1 and 4 alone, to the
-    bit, and its backbone pass runs only up to block 4's expansion (``--hncc-weights 1 2 0``)."""
+    bit, and its backbone pass runs only up to block 4's expansion (``--tap-weights 1 2 0``), also built from
+    the scale preset's configuration with those tap weights."""
     three = HierarchicalNCCMatcher(hncc.extractor, (1.0, 2.0, 0.0), hncc.centrings, scales=(1.0,), verification=None)
     two = HierarchicalNCCMatcher(MultiTapExtractor.from_torchvision("mobilenet_v2", ("1", "4.conv.0")), (1.0, 2.0),
                                  hncc.centrings[:2], scales=(1.0,), verification=None)
@@ -711,6 +714,10 @@ def test_a_zero_weight_leaves_its_tap_out_and_the_pass_stops_before_it(hncc):
     assert list(three.extractor._graphs) == [("1", "4.conv.0")]
     torch.testing.assert_close(matched, two.match_with_scale(torch.from_numpy(image)[None], two.prepare(template)),
                                atol=0, rtol=0)
+    configured = make_matcher(PRESETS["scale"].replace(scales=(1.0,), tap_weights=(1.0, 2.0, 0.0), verification=None))
+    assert configured.weights == (1.0, 2.0, 0.0) and configured.verification is None and not configured.estimates_scale
+    torch.testing.assert_close(configured.match_with_scale(torch.from_numpy(image)[None], configured.prepare(template)),
+                               matched, atol=0, rtol=0)
 
 
 def test_hncc_refuses_bad_settings():
@@ -763,7 +770,7 @@ def test_seeding_is_offline_and_idempotent(tmp_path, monkeypatch):
 def test_missing_weights_say_which_file_and_where(tmp_path, monkeypatch, backbone, kind):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
     with pytest.raises(MissingWeightsError) as error:
-        make_matcher(f"{kind}_{backbone}")
+        make_matcher(MatcherConfig({"cnn": "single_layer", "hncc": "fused"}[kind], backbone=backbone))
     message = str(error.value)
     assert checkpoint_path(BACKBONES[backbone].weights).name in message
     assert str(tmp_path / "hub" / "checkpoints") in message and "TORCH_HOME" in message
@@ -772,7 +779,7 @@ def test_missing_weights_say_which_file_and_where(tmp_path, monkeypatch, backbon
 @pytest.mark.skipif(not checkpoint_path(BACKBONES["vgg16"].weights).is_file(), reason="VGG-16 weights not in the cache")
 def test_vgg16_finds_a_cut_template():
     image = textured_scene(13)
-    x, y, _ = make_matcher("cnn_vgg16").match(image, image[70:102, 130:162].copy())
+    x, y, _ = make_matcher(MatcherConfig(backbone="vgg16")).match(image, image[70:102, 130:162].copy())
     assert abs(x - 146) < 1 and abs(y - 86) < 1
 
 
@@ -783,7 +790,7 @@ def test_vgg16_finds_a_cut_template():
     (np.zeros((64, 64), np.uint8), np.zeros((32, 32, 3), np.uint8), ValueError, "(H, W, 3)"),
     (np.zeros((64, 64, 4), np.uint8), np.zeros((32, 32, 3), np.uint8), ValueError, "(B, H, W, 3)"),
 ])
-@pytest.mark.parametrize("name", ["pixel_ncc", "sift", "cnn_mobilenet_v2", "hncc_mobilenet_v2"])
+@pytest.mark.parametrize("name", ["pixel_ncc", "sift", "paper", "scale"])
 def test_bad_inputs_raise_clear_errors(cnn, name, image, template, error, words):
     with pytest.raises(error, match=words.replace("(", r"\(").replace(")", r"\)")):
         make_matcher(name).match(image, template)
@@ -796,20 +803,15 @@ def test_template_count_must_match_the_images(cnn):
 
 
 def test_unknown_matcher_name_lists_the_choices():
-    with pytest.raises(ValueError, match="cnn_mobilenet_v2"):
+    with pytest.raises(ValueError, match="robust_cascade"):  # the presets are listed
         make_matcher("cnn_resnet")
-    assert set(MATCHER_NAMES) == {"sift", "orb", "pixel_ncc", "cnn_mobilenet_v2", "cnn_vgg16", "cnn_mobilenet_v2_verified",
-                                  "hncc_mobilenet_v2", "hncc_vgg16", "hncc_mobilenet_v2_halves", "hncc_vgg16_halves",
-                                  "hncc_mobilenet_v2_lookalikes", "hncc_vgg16_lookalikes",
-                                  "hncc_mobilenet_v2_halves_lookalikes", "hncc_vgg16_halves_lookalikes",
-                                  "hncc_mobilenet_v2_halves_lookalikes_cascade", "hncc_vgg16_halves_lookalikes_cascade"}
-    for name in ("hncc_resnet_halves", "hncc_mobilenet_v2_lookalikes_halves", "hncc_mobilenet_v2_lookalikes_lookalikes",
-                 "hncc_mobilenet_v2_lookalikes_cascade", "hncc_mobilenet_v2_cascade_halves_lookalikes"):
+    assert set(PRESET_NAMES) == set(PRESETS) == {"paper", "paper_verified", "scale", "robust", "robust_cascade", "photo",
+                                                 "pixel_ncc", "sift", "orb"}
+    for name in ("cnn_mobilenet_v2", "hncc_mobilenet_v2", "hncc_mobilenet_v2_halves_lookalikes", "robust_halves", "Paper"):
         with pytest.raises(ValueError, match=f"unknown matcher '{name}'"):
             make_matcher(name)
-    matcher = make_matcher("hncc_mobilenet_v2_halves_lookalikes")
-    assert (matcher.name, matcher.parts, matcher.look_alikes) == ("hncc_mobilenet_v2_halves_lookalikes", "halves",
-                                                                  LookAlikes())
+    matcher = make_matcher("robust")
+    assert (matcher.name, matcher.parts, matcher.look_alikes) == ("robust", "halves", LookAlikes())
 
 
 # ---------------------------------------------------------------- classical baselines

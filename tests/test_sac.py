@@ -80,20 +80,6 @@ def test_terminated_transitions_do_not_bootstrap():
     assert not torch.allclose(agent.td_target(alive), alive.reward)
 
 
-def test_precision_reward_pays_for_the_error_below_the_threshold_only():
-    """``"paper"`` passes the env's reward through; ``"precision"`` subtracts w ||e(s')|| / threshold
-    inside the threshold (e(s') = next_obs[:, :2]) and leaves the rest, terminal TD targets included."""
-    next_obs = torch.zeros(4, 5)
-    next_obs[:, 0] = torch.tensor([0.0, 0.03, 0.08, 0.3])  # ||e||: 0, 0.3, 0.8 thresholds, outside
-    batch = random_buffer(4).sample(4, torch.Generator())._replace(
-        reward=torch.tensor([0.0, 0.0, 0.0, -1.0]), next_obs=next_obs, terminated=torch.ones(4))
-    assert torch.equal(SACAgent(SACConfig(**SMALL)).td_target(batch), batch.reward)
-    precision = SACAgent(SACConfig(**SMALL, reward="precision", precision_weight=0.5, e_thresh=0.1))
-    assert torch.allclose(precision.td_target(batch), torch.tensor([0.0, -0.15, -0.4, -1.0]))
-    with pytest.raises(ValueError, match="reward must be one of"):
-        SACAgent(SACConfig(reward="dense"))
-
-
 def test_td_target_uses_the_smaller_twin():
     agent = SACAgent(SACConfig(**SMALL))
     batch = random_buffer(64).sample(64, torch.Generator().manual_seed(0))._replace(terminated=torch.zeros(64))
@@ -180,45 +166,6 @@ def test_previous_action_noise_touches_a_prev_only():
     noisy = SACAgent(SACConfig(**SMALL, previous_action_noise=0.5)).actor_input(state)
     assert torch.equal(noisy[:, :3], state[:, :3])
     assert (noisy[:, 3:] - state[:, 3:]).abs().mean() > 0.2 and noisy[:, 3:].abs().max() <= 1.0
-
-
-def test_image_rotation_augment_lets_demos_of_one_quadrant_teach_every_direction():
-    """Demos of the linear law a = 3 e with e in the first quadrant only (e_x, e_y > 0): a plain
-    clone is wrong for errors in the opposite quadrant; turned with its actions, it follows the law."""
-    rng = np.random.default_rng(0)
-    obs = rng.uniform(0, 0.3, (4096, 5)).astype(np.float32)
-    obs[:, 3:] = rng.uniform(-1, 1, (4096, 2))
-    demos = ReplayBuffer.from_arrays(obs, linear_expert(obs), -np.ones(4096), obs, np.zeros(4096), is_demo=True)
-    probe = -rng.uniform(0.05, 0.3, (512, 5)).astype(np.float32)
-    miss = {}
-    for augment in (False, True):
-        agent = SACAgent(SACConfig(**{**SMALL, "bc_steps": 1500, "image_rotation_augment": augment}))
-        agent.pretrain_actor(demos)
-        miss[augment] = float(np.abs(agent.act(probe, deterministic=True) - linear_expert(probe)).mean())
-    assert miss[True] < 0.15 and miss[False] > 2 * miss[True]
-
-
-def test_image_rotation_turns_errors_previous_and_next_action_by_one_angle():
-    from pipeline.rl.augment import image_plane_pairs, rotate_image_errors
-    from pipeline.rl.buffer import Batch
-    from pipeline.servo_state import state_layout
-
-    error_dims, previous_action_dims = state_layout(3)  # (e_x, e_y, gamma, e_s, a_x, a_y, a_z)
-    pairs = image_plane_pairs(error_dims, previous_action_dims, 3)
-    assert pairs.tolist() == [[0, 1], [4, 5]]
-    batch = Batch(obs=torch.randn(64, 7), action=torch.randn(64, 3), reward=torch.randn(64),
-                  next_obs=torch.randn(64, 7), terminated=torch.zeros(64), is_demo=torch.zeros(64, dtype=torch.bool))
-    out = rotate_image_errors(batch, pairs, torch.Generator().manual_seed(0), turn_action=True)
-    angle = lambda v: torch.atan2(v[:, 1], v[:, 0])  # noqa: E731
-    turns = [torch.remainder(angle(after[:, list(p)]) - angle(before[:, list(p)]), 2 * torch.pi)
-             for before, after in ((batch.obs, out.obs), (batch.next_obs, out.next_obs)) for p in pairs.tolist()]
-    turns.append(torch.remainder(angle(out.action) - angle(batch.action), 2 * torch.pi))
-    for turn in turns[1:]:
-        torch.testing.assert_close(turn, turns[0], atol=1e-4, rtol=0)
-    torch.testing.assert_close(out.obs[:, [2, 3, 6]], batch.obs[:, [2, 3, 6]])
-    torch.testing.assert_close(out.action[:, 2], batch.action[:, 2])
-    with pytest.raises(ValueError, match="choose one"):
-        SACAgent(SACConfig(**SMALL, image_rotation_augment=True, mount_rotation_augment=True))
 
 
 REST = np.array([0.02, -0.01], dtype=np.float32)

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 import tasks
-from pipeline.perception import make_matcher
-from pipeline.servo_state import ServoStateWrapper
+from pipeline.perception import PRESETS, make_matcher
+from pipeline.servo_state import ServoStateWrapper, scale_matcher_problem
 from pipeline.perception.weights import seed_mobilenet_v2
 
 
@@ -112,7 +112,7 @@ def test_unknown_reward_source_is_refused():
 @pytest.fixture(scope="module")
 def hncc():
     seed_mobilenet_v2()
-    return make_matcher("hncc_mobilenet_v2")
+    return make_matcher("scale")
 
 
 def test_three_axis_state_holds_the_log_scale_error(hncc):
@@ -142,5 +142,12 @@ def test_ibvs_drives_the_height_from_the_scale_error(hncc):
 def test_three_axis_state_needs_a_scale_estimating_matcher():
     with pytest.raises(ValueError, match="estimates scale"):
         ServoStateWrapper(DiscWorld(action_dim=3), matcher=make_matcher("pixel_ncc"))
-    with pytest.raises(ValueError, match="'hncc_mobilenet_v2' does not"):  # one template scale: sigma is always 1
-        ServoStateWrapper(DiscWorld(action_dim=3), matcher=make_matcher("hncc_mobilenet_v2", scales=(1.0,)))
+    with pytest.raises(ValueError, match=r"'scale\(scales=\(1.0,\)\)' does not"):  # one template scale: sigma is always 1
+        ServoStateWrapper(DiscWorld(action_dim=3), matcher=make_matcher(PRESETS["scale"].replace(scales=(1.0,))))
+
+
+def test_scale_matcher_problem_names_the_scale_presets_and_the_matcher():
+    problem = scale_matcher_problem(3, "paper", False)
+    assert "needs a matcher that estimates scale (scale, robust, robust_cascade); 'paper' does not" in problem
+    assert scale_matcher_problem(3, "robust", True) is None
+    assert scale_matcher_problem(2, "paper", False) is None  # a 2-axis state has no e_s

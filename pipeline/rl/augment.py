@@ -1,5 +1,4 @@
-"""Rotation augmentation of matcher-state transitions: mount rotation (uncalibrated variants) and
-image-plane rotation (calibrated cameras, ``image_plane_pairs``).
+"""Rotation augmentation of matcher-state transitions: mount rotation (uncalibrated variants).
 
 Turning the camera about its optical axis by an angle theta turns every matcher error
 e = (e_x, e_y) (normalised image coordinates about the image centre, x right, y down) by theta and
@@ -29,10 +28,9 @@ def image_error_pairs(error_dims: tuple[int, ...], action_dim: int) -> Tensor:
     return torch.tensor([error_dims[i:i + 2] for i in range(0, len(error_dims), action_dim)])
 
 
-def rotate_image_errors(batch: Batch, pairs: Tensor, generator: torch.Generator, turn_action: bool = False) -> Batch:
+def rotate_image_errors(batch: Batch, pairs: Tensor, generator: torch.Generator) -> Batch:
     """``batch`` with the (x, y) ``pairs`` of obs and next_obs turned by one angle per transition,
-    uniform in [-pi, pi) (``pairs`` from ``image_error_pairs``); with ``turn_action`` the action's
-    (a_x, a_y) too (``image_plane_pairs``: a calibrated camera turned with its velocity command)."""
+    uniform in [-pi, pi) (``pairs`` from ``image_error_pairs``)."""
     theta = (2 * torch.rand(batch.obs.shape[0], generator=generator) - 1) * math.pi
     cos, sin = torch.cos(theta)[:, None], torch.sin(theta)[:, None]
 
@@ -41,16 +39,4 @@ def rotate_image_errors(batch: Batch, pairs: Tensor, generator: torch.Generator,
         out = values.clone()
         out[:, pairs[:, 0]], out[:, pairs[:, 1]] = cos * x - sin * y, sin * x + cos * y
         return out
-    action = turned(batch.action, torch.tensor([[0, 1]])) if turn_action else batch.action
-    return batch._replace(obs=turned(batch.obs, pairs), next_obs=turned(batch.next_obs, pairs), action=action)
-
-
-def image_plane_pairs(error_dims: tuple[int, ...], previous_action_dims: tuple[int, ...], action_dim: int) -> Tensor:
-    """The (x, y) state pairs that turn with a calibrated camera's image plane: (e_x, e_y) and
-    (a_x, a_y) of a(t-1), of every stacked step.
-
-    With the camera looking straight down and its image axes along the velocity command's x and y
-    (the calibrated variants), turning the scene about the optical axis by theta turns e, a(t-1)
-    and the next action together and changes nothing else the state holds (gamma, e_s, a_z, the
-    reward): the servo law is equivariant, exactly up to the square image's border."""
-    return torch.cat([image_error_pairs(error_dims, action_dim), image_error_pairs(previous_action_dims, action_dim)])
+    return batch._replace(obs=turned(batch.obs, pairs), next_obs=turned(batch.next_obs, pairs))

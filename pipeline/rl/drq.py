@@ -101,14 +101,11 @@ class PixelSACAgent(SACAgent):
     ``pixels.feature_dim`` + the low-dimensional state size (``obs["state"]``)."""
 
     def __init__(self, cfg: SACConfig, pixels: PixelConfig):
-        if cfg.reward != "paper":
-            raise ValueError(f"reward {cfg.reward!r} reads the matcher error from the state, which the pixel agent "
-                             "does not have; use reward 'paper'")
         if cfg.goal_rest_weight > 0:
             raise ValueError("the goal-rest term sets the state's error entries to 0, and the pixel agent's state has "
                              "none; use goal_rest_weight 0")
-        if cfg.mount_features or cfg.mount_rotation_augment or cfg.image_rotation_augment:
-            raise ValueError("mount_features and the rotation augmentations read the matcher errors of the state, "
+        if cfg.mount_features or cfg.mount_rotation_augment:
+            raise ValueError("mount_features and the rotation augmentation read the matcher errors of the state, "
                              "which the pixel agent's input does not hold; leave them off with --agent pixels")
         if cfg.obs_dim <= pixels.feature_dim:
             raise ValueError(f"obs_dim ({cfg.obs_dim}) must be feature_dim ({pixels.feature_dim}) + the state size")

@@ -27,21 +27,19 @@ import copy
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal, Protocol, get_args
+from typing import Protocol
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pipeline.rl.augment import image_error_pairs, image_plane_pairs, rotate_image_errors
+from pipeline.rl.augment import image_error_pairs, rotate_image_errors
 from pipeline.rl.buffer import Batch
 from pipeline.rl.mount_features import NUM_FEATURES as NUM_MOUNT_FEATURES, MountFeatures
 from pipeline.rl.rest_point import at_goal_at_rest
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-Reward = Literal["paper", "precision"]
-REWARDS = get_args(Reward)
 
 
 @dataclass
@@ -100,12 +98,6 @@ class SACConfig:
     actor learns to repeat its last action, and a fine-tuned one then runs away with a wrong one
     (docs/design.md, "Fine-tuning on the realistic scenes"). 0: off; the warm start sets it
     and refuses another value here (``WarmStartConfig.previous_action_noise`` in rl/train.py)."""
-    reward: Reward = "paper"
-    """Reward the critics learn. ``paper``: the env's reward as is (Eq. 4: -1 while ||e|| >= e_thresh,
-    else 0); ``precision``: plus ``-precision_weight * ||e(s')|| / e_thresh`` while ||e(s')|| < e_thresh,
-    with e(s') the matcher error in the next state (Eq. 4 pays nothing for the last pixels)."""
-    precision_weight: float = 0.5
-    """Weight of the ``precision`` term (reward units at the threshold)."""
     e_thresh: float = 0.1
     """Success threshold on ||e|| (normalised); the training loop sets it from the task's E_THRESH."""
     mount_features: bool = False
@@ -115,11 +107,6 @@ class SACConfig:
     """Turn the image errors of every sampled transition (BC, critic and actor batches) by a random
     angle about the image centre, as a random camera mount would (``pipeline.rl.augment``; for the
     uncalibrated variants, where psi is unknown; off: batches as sampled)."""
-    image_rotation_augment: bool = False
-    """Turn the image errors, a(t-1) and the action of every sampled transition together by a
-    random angle about the optical axis (``augment.image_plane_pairs``; calibrated variants, where
-    the servo law is rotation equivariant: each demo then stands for every direction of approach).
-    Not with ``mount_rotation_augment``. Off: batches as sampled."""
     seed: int = 0
     """Network initialisation and sampling seed; the training loop sets it from --seed."""
 
@@ -180,8 +167,6 @@ class SACAgent:
     """SAC learner and policy. See the package docstring for the call sequence."""
 
     def __init__(self, cfg: SACConfig):
-        if cfg.reward not in REWARDS:
-            raise ValueError(f"reward must be one of {REWARDS}, got {cfg.reward!r}")
         self.cfg = cfg
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
@@ -196,12 +181,7 @@ class SACAgent:
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.counters = {"bc_steps": 0, "critic_pretrain_steps": 0, "updates": 0, "critic_updates": 0}
-        if cfg.mount_rotation_augment and cfg.image_rotation_augment:
-            raise ValueError("mount_rotation_augment turns the errors alone (unknown mount), image_rotation_augment "
-                             "turns errors and actions (calibrated camera): choose one")
-        self.rotated_pairs = (image_error_pairs(cfg.error_dims, cfg.action_dim) if cfg.mount_rotation_augment else
-                              image_plane_pairs(cfg.error_dims, cfg.previous_action_dims, cfg.action_dim)
-                              if cfg.image_rotation_augment else None)
+        self.rotated_pairs = image_error_pairs(cfg.error_dims, cfg.action_dim) if cfg.mount_rotation_augment else None
         self.prior_actor: nn.Module | None = None
 
     def keep_prior(self) -> None:
@@ -228,22 +208,13 @@ class SACAgent:
         return self.act(obs["state"], deterministic)
 
     # ------------------------------------------------------------------ losses
-    def reward(self, batch: Batch) -> Tensor:
-        """The reward of ``cfg.reward`` (B,): the batch's (env) reward, with ``"precision"`` plus a
-        term linear in the next state's error below the threshold (Eq. 4 pays nothing there)."""
-        if self.cfg.reward == "paper":
-            return batch.reward
-        current_xy = list(self.cfg.error_dims[-self.cfg.action_dim:][:2])  # (e_x, e_y) of s', the newest step
-        error = torch.linalg.norm(batch.next_obs[:, current_xy], dim=-1) / self.cfg.e_thresh
-        return batch.reward - self.cfg.precision_weight * torch.where(error < 1, error, 0.0)
-
     @torch.no_grad()
     def td_target(self, batch: Batch) -> Tensor:
         """r + gamma * (1 - terminated) * (min_i Q'_i(s', a') - alpha * log pi(a'|s')), a' ~ pi(s'),
-        r = ``self.reward(batch)``."""
+        r = the batch's (env) reward."""
         next_action, next_log_prob = sample_tanh_gaussian(*self.actor(batch.next_obs), self.generator)
         soft_value = self.critic_target(batch.next_obs, next_action).min(0).values - self.alpha * next_log_prob
-        return self.reward(batch) + self.cfg.gamma * (1.0 - batch.terminated) * soft_value
+        return batch.reward + self.cfg.gamma * (1.0 - batch.terminated) * soft_value
 
     def critic_loss(self, batch: Batch) -> Tensor:
         """Sum over the twin critics of the mean squared TD error."""
@@ -311,12 +282,11 @@ class SACAgent:
         return loss
 
     def sample(self, sampler: Sampler) -> Batch:
-        """One training batch from ``sampler`` (rotation augmented with ``mount_rotation_augment`` or
-        ``image_rotation_augment``)."""
+        """One training batch from ``sampler`` (rotation augmented with ``mount_rotation_augment``)."""
         batch = sampler.sample(self.cfg.batch_size, self.generator)
         if self.rotated_pairs is None:
             return batch
-        return rotate_image_errors(batch, self.rotated_pairs, self.generator, turn_action=self.cfg.image_rotation_augment)
+        return rotate_image_errors(batch, self.rotated_pairs, self.generator)
 
     def update(self, sampler: Sampler) -> dict[str, float]:
         """One SAC step: ``utd_ratio`` critic updates on fresh batches, then one actor and one

@@ -7,7 +7,7 @@ load from other processes hits them alike): the state agent at the project's def
 batch 256) and at the pixel arm's UTD / batch, and the pixel agent at each image size (with the
 default strided encoder and, with ``--drq-encoder``, DrQ's own 4-layer one; with
 ``--equal-settings`` also at the state agent's UTD 4, batch 256). Per env step, the
-env-side cost of each observation: the matcher on one 256 px frame (``cnn_mobilenet_v2``, template
+env-side cost of each observation: the matcher on one 256 px frame (the ``paper`` preset, template
 prepared) for the state agent; downsampling the wrist frame plus the encoder forward for the pixel
 agent's action. Buffers are random (timing only). Prints one JSON line.
 """
@@ -23,7 +23,7 @@ import _runtime_env  # noqa: F401  (before torch)
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-from pipeline.perception import DEFAULT_MATCHER, make_matcher  # noqa: E402
+from pipeline.perception import DEFAULT_MATCHER, make_matcher  # noqa: E402  (the paper preset)
 from pipeline.pixel_state import downsample  # noqa: E402
 from pipeline.rl.buffer import ReplayBuffer  # noqa: E402
 from pipeline.rl.drq import PIXEL_CHANNELS, PixelConfig, PixelSACAgent  # noqa: E402

@@ -1,6 +1,6 @@
 """Decode speed of a demo dataset's wrist video through lerobot with each video backend.
 
-    python scripts/bench/bench_video_decode.py --root datasets/ur5e_servo_demos [--frames 200]
+    python scripts/bench/bench_video_decode.py --root datasets/default_demos [--frames 200]
 
 Reads the same frames (``LeRobotDataset.__getitem__``, which decodes the video frame at each
 timestamp) with ``torchcodec`` (needs the system FFmpeg libraries that ``make setup`` installs)

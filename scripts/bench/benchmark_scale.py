@@ -5,7 +5,7 @@
 For each scene (seeds from --seed) the wrist camera looks down from the goal's xy at heights
 around the goal height (``--offsets-cm``), under the episode's randomised lighting and with its
 clutter (``UR5eVisualServoEnv.views_above_goal``). Each scale source (``servo_state.SCALE_SOURCES``)
-gives e_s on every view: ``matcher`` = log sigma - log sigma* from ``hncc_mobilenet_v2``'s
+gives e_s on every view: ``matcher`` = log sigma - log sigma* from the ``scale`` preset's
 template scales, ``goal_registration`` = the wrist image registered on the goal image. The truth is
 the table plane's log(h* / h) (h* = 0.30 m; the target's own top is at most 3 cm higher, so its
 scale differs from the table's by up to 0.01 in log at 2 cm; both are 0 at the goal).
@@ -39,7 +39,7 @@ import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import tasks  # noqa: E402
-from pipeline.perception import SCALE_MATCHER, make_matcher  # noqa: E402
+from pipeline.perception import make_matcher  # noqa: E402
 from pipeline.perception.goal_registration import GoalRegistration, RegistrationCurve  # noqa: E402
 from pipeline.servo_state import SCALE_SOURCES  # noqa: E402
 from pipeline.viz import save_registration_views  # noqa: E402
@@ -76,7 +76,7 @@ def scale_errors(args: ScaleArgs) -> tuple[np.ndarray, dict[str, np.ndarray], di
     scene's registrations at ``pictured_offsets`` (label, curve, true log sigma)."""
     env = gym.make(tasks.ENV_ID, variant="realistic", obs_mode="rgb")
     task = env.unwrapped
-    matcher, registration = make_matcher(SCALE_MATCHER), GoalRegistration()
+    matcher, registration = make_matcher("scale"), GoalRegistration()
     heights = HOME_CAMERA_HEIGHT + np.asarray(args.offsets_cm) / 100
     errors = {source: np.zeros((args.scenes, len(heights))) for source in SCALE_SOURCES}
     seconds = dict.fromkeys(SCALE_SOURCES, 0.0)

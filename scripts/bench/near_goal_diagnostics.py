@@ -1,7 +1,7 @@
 """Where a trained agent's final pixel error comes from: its policy and critic near the goal.
 
-    .venv/bin/python scripts/bench/near_goal_diagnostics.py --demos datasets/ur5e_servo_demos \
-        --checkpoint bc=runs/warm_seed0/agent_bc.pt sac=runs/warm_seed0/agent.pt
+    .venv/bin/python scripts/bench/near_goal_diagnostics.py --demos datasets/default_demos \
+        --checkpoint bc=runs/default_warm_seed0/agent_bc.pt sac=runs/default_warm_seed0/agent.pt
 
 Reads the demo states (the mink expert's episodes, DART noise) and, per checkpoint, on the demo
 states inside the success threshold (||e|| < E_THRESH, "in") and outside it ("out"):
