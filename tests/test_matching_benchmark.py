@@ -191,7 +191,7 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     import sys
     from pathlib import Path
 
-    from pipeline.perception import make_matcher
+    from pipeline.perception import PRESETS, MatcherConfig, make_matcher
     from pipeline.matching_benchmark import render_frames, run_method
     from tasks.visual_servo import TEMPLATE_BOX
 
@@ -205,37 +205,39 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     old = Frames(**{**vars(frames), "goal_images": None})
     old.save(tmp_path / "old.npz")
     assert "goal_images" not in np.load(tmp_path / "old.npz").files and Frames.load(tmp_path / "old.npz").goal_images is None
-    matcher = make_matcher("hncc_mobilenet_v2_halves_lookalikes")
+    matcher = make_matcher("robust")
     with pytest.raises(ValueError, match="delete the frames file and run again"):
         run_method(matcher, Frames.load(tmp_path / "old.npz"))
     result = run_method(matcher, frames)
     assert result["predictions"].shape == (2, 3) and result["stood"] is None
-    cascade = make_matcher("hncc_mobilenet_v2_halves_lookalikes_cascade")
+    cascade = make_matcher("robust_cascade")
     stood = run_method(cascade, frames)["stood"]
     explained = [cascade.explain(torch.from_numpy(frames.images[i])[None], frames.prepared_templates(cascade, slice(i, i + 1)))
                  for i in range(2)]
     assert stood.dtype == bool and stood.tolist() == [e.escalated is False for e in explained]
     script = Path(__file__).resolve().parents[1] / "scripts" / "benchmark_matching.py"
     done = subprocess.run([sys.executable, str(script), "--variant", "realistic", "--scenes", "2", "--frames",
-                           str(tmp_path / "old.npz"), "--methods", "pixel_ncc", "hncc_mobilenet_v2_lookalikes",
+                           str(tmp_path / "old.npz"), "--methods", "pixel_ncc", "photo",
                            "--out", str(tmp_path / "out")], capture_output=True, text=True)
     assert done.returncode != 0 and "Traceback" not in done.stderr  # refused before any method runs, in one line
-    assert "hncc_mobilenet_v2_lookalikes need each template's goal image" in done.stderr
+    assert "photo need each template's goal image" in done.stderr
     assert not (tmp_path / "out" / "results.json").exists()
     subprocess.run([sys.executable, str(script), "--variant", "realistic", "--scenes", "2", "--frames",
-                    str(tmp_path / "new.npz"), "--methods", "pixel_ncc", "cnn_mobilenet_v2", "hncc_mobilenet_v2_lookalikes",
+                    str(tmp_path / "new.npz"), "--methods", "pixel_ncc", "paper", "photo",
                     cascade.name, "--examples", "2", "--threads", "1", "--out", str(tmp_path / "out")], capture_output=True, text=True,
                    check=True)
     written = {path.name for path in (tmp_path / "out").iterdir()}
-    assert {"results.json", "examples.png", "explained_hncc_mobilenet_v2_lookalikes.png",
-            "explained_cnn_mobilenet_v2.png"} <= written
+    assert {"results.json", "examples.png", "explained_photo.png", "explained_paper.png"} <= written
     assert not any(name.startswith("explained_pixel") for name in written)  # only the CNN matchers explain
     methods = json.loads((tmp_path / "out" / "results.json").read_text())["methods"]
     assert "miss_causes" not in methods["pixel_ncc"]
-    for name in ("cnn_mobilenet_v2", "hncc_mobilenet_v2_lookalikes"):  # every miss has its one cause
+    assert set(methods) == {"pixel_ncc", "paper", "photo", cascade.name}  # results are keyed by the preset names
+    for name in methods:  # each records the configuration that ran, which rebuilds the preset
+        assert MatcherConfig.from_record(methods[name]["config"]) == PRESETS[name]
+    for name in ("paper", "photo"):  # every miss has its one cause
         causes = methods[name]["miss_causes"]
         assert sum(causes[c] for c in MISS_CAUSES) == round(2 * (1 - methods[name]["match_rate"]))
-    assert "stood_share" not in methods["hncc_mobilenet_v2_lookalikes"]
+    assert "stood_share" not in methods["photo"]
     split = methods[cascade.name]
     assert split["stood"]["n"] == int(stood.sum()) and split["stood"]["n"] + split["escalated"]["n"] == 2
     assert split["stood_share"] == stood.mean()
@@ -243,21 +245,26 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
         (tmp_path / "out" / "table.md").read_text()
 
 
-def test_a_scale_searching_verified_hncc_is_announced_as_slow_before_real_pairs():
+def test_a_scale_searching_verified_fused_matcher_is_announced_as_slow_before_real_pairs():
     """KTM's photographs take such a matcher seconds per pair: the script says so and names the faster setting."""
     import sys
     from pathlib import Path
 
-    from pipeline.perception import make_matcher
+    from pipeline.perception import PRESETS, make_matcher
+    from pipeline.perception.hierarchical import LOOK_ALIKES, PART_VERIFICATIONS
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
     from benchmark_matching import slow_on_pairs_note
 
-    assert "--hncc-scales 1.0 --no-hncc-verify" in slow_on_pairs_note(make_matcher("hncc_mobilenet_v2_lookalikes"))
-    assert "four halves" in slow_on_pairs_note(make_matcher("hncc_mobilenet_v2_halves"))
-    assert "four halves" not in slow_on_pairs_note(make_matcher("hncc_mobilenet_v2_lookalikes"))
-    assert slow_on_pairs_note(make_matcher("hncc_mobilenet_v2_lookalikes", scales=(1.0,))) is None
-    assert slow_on_pairs_note(make_matcher("hncc_mobilenet_v2", verification=None)) is None
+    look_alikes = PRESETS["scale"].replace(look_alikes=LOOK_ALIKES)  # five scales, verified
+    assert "the photo preset (one scale, unverified)" in slow_on_pairs_note(make_matcher(look_alikes))
+    halves = PRESETS["scale"].replace(parts="halves", verification=PART_VERIFICATIONS["halves"])
+    assert "four halves" in slow_on_pairs_note(make_matcher(halves))
+    assert "four halves" in slow_on_pairs_note(make_matcher("robust"))
+    assert "four halves" not in slow_on_pairs_note(make_matcher(look_alikes))
+    assert slow_on_pairs_note(make_matcher(look_alikes.replace(scales=(1.0,)))) is None
+    assert slow_on_pairs_note(make_matcher(PRESETS["scale"].replace(verification=None))) is None
+    assert slow_on_pairs_note(make_matcher("photo")) is None  # the faster setting the note names
     assert slow_on_pairs_note(make_matcher("pixel_ncc")) is None
 
 
@@ -281,14 +288,15 @@ def test_the_pairs_benchmark_explains_each_hierarchical_method_on_its_pairs(tmp_
             cv2.imwrite(str(stem.with_suffix(".jpg")), image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 100])
             stem.with_suffix(".txt").write_text(",".join(map(str, box)) + "\n")
     script = Path(__file__).resolve().parents[1] / "scripts" / "benchmark_matching.py"
-    subprocess.run([sys.executable, str(script), "--pairs", str(pairs), "--methods", "pixel_ncc", "hncc_mobilenet_v2",
-                    "--hncc-scales", "1.0", "--no-hncc-verify", "--examples", "2", "--threads", "1",
+    subprocess.run([sys.executable, str(script), "--pairs", str(pairs), "--methods", "pixel_ncc", "scale",
+                    "--scales", "1.0", "--no-verify", "--examples", "2", "--threads", "1",
                     "--out", str(tmp_path / "out")], capture_output=True, text=True, check=True)
-    iou = json.loads((tmp_path / "out" / "results.json").read_text())["methods"]["hncc_mobilenet_v2"]["iou"]
+    iou = json.loads((tmp_path / "out" / "results.json").read_text())["methods"]["scale"]["iou"]
     assert iou[0] > 0.5 >= iou[1]
-    assert (tmp_path / "out" / "explained_hncc_mobilenet_v2.png").stat().st_size > 0
+    assert (tmp_path / "out" / "explained_scale.png").stat().st_size > 0
     assert not (tmp_path / "out" / "explained_pixel_ncc.png").exists()
-    wrong = subprocess.run([sys.executable, str(script), "--pairs", str(pairs), "--methods", "hncc_mobilenet_v2",
-                            "--hncc-weights", "1", "2", "--out", str(tmp_path / "wrong")], capture_output=True, text=True)
+    wrong = subprocess.run([sys.executable, str(script), "--pairs", str(pairs), "--methods", "scale",
+                            "--tap-weights", "1", "2", "--out", str(tmp_path / "wrong")], capture_output=True, text=True)
     assert wrong.returncode == 1 and "Traceback" not in wrong.stderr
-    assert "hncc_mobilenet_v2: need one non-negative weight per tap (1, 4.conv.0, 7.conv.0), got (1.0, 2.0)" in wrong.stderr
+    assert "scale: need one non-negative tap weight per tap (1, 4.conv.0, 7.conv.0), not all 0; got (1.0, 2.0)" \
+        in wrong.stderr

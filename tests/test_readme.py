@@ -23,7 +23,7 @@ def readme_commands() -> list[list[str]]:
     for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
         for line in block.replace("\\\n", " ").splitlines():
             words = shlex.split(line, comments=True)
-            if any(re.fullmatch(r"scripts/\w+\.py", w) for w in words):
+            if any(re.fullmatch(r"scripts/(?:bench/)?\w+\.py", w) for w in words):
                 commands.append(words)
     return commands
 
@@ -32,7 +32,7 @@ COMMANDS = readme_commands()
 
 
 def script_of(words: list[str]) -> str:
-    return next(w for w in words if re.fullmatch(r"scripts/\w+\.py", w))
+    return next(w for w in words if re.fullmatch(r"scripts/(?:bench/)?\w+\.py", w))
 
 
 def test_readme_shows_the_entry_points():

@@ -1,4 +1,4 @@
-"""Hierarchical, scale-adaptive deep-feature NCC matcher (issue 11).
+"""Hierarchical, scale-adaptive deep-feature NCC matcher (the `scale`, `robust` and `photo` presets).
 
 In the spirit of Deep-DIM (Gao and Spratling 2021, whose best VGG features fuse a first-block layer
 with fourth-block layers): NCC (Eq. 1) is computed on several depths of one backbone and fused.

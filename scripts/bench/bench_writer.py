@@ -1,6 +1,6 @@
 """Time ``DemoWriter.end_episode`` (save, commit) on synthetic 20-frame episodes, without a simulator.
 
-    PYTHONPATH=. python scripts/bench/bench_writer.py --root /tmp/bench_writer --episodes 8
+    python scripts/bench/bench_writer.py --root reports/bench_writer --episodes 8
 
 Compare two source trees by running it with each on ``PYTHONPATH`` at the same time (the commit's
 cost is a ratio, not an absolute). Last printed line: one JSON object (seconds per ``end_episode``).
