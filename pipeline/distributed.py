@@ -156,7 +156,8 @@ def _train_remote(train: Callable, config, demo_files: dict[str, bytes] | None) 
 
 
 def ray_sweep(configs: list, train: Callable) -> Iterator[tuple[object, dict]]:
-    """Train every ``TrainConfig`` as one Ray task running ``train`` (``pipeline.rl.train.train``); yield (config, result) as runs finish, after
+    """Train every ``TrainConfig`` as one Ray task running ``train`` (``pipeline.rl.train.train``);
+    yield (config, result) as runs finish, after
     writing each run's files under its ``config.out`` on the driver. Demo datasets travel as
     objects (``pack_dataset``), so workers need no shared filesystem. Call ``connect`` first."""
     import ray

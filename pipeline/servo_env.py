@@ -84,7 +84,8 @@ def make_servo_env(matcher: MatcherConfig | str | None = None, *, variant: str =
     return _wrapped_task(num_envs=num_envs, sim_backend=sim_backend, matcher_device=device, **kwargs)
 
 
-def _wrapped_task(matcher: MatcherConfig, reward_source: str, matcher_device: str | None = None, observation: str = "matcher",
+def _wrapped_task(matcher: MatcherConfig, reward_source: str, matcher_device: str | None = None,
+                  observation: str = "matcher",
                   image_size: int = 64, history: int = 0, scale_source: str = DEFAULT_SCALE_SOURCE,
                   relocalise: int | None = None, **task_kwargs):
 

@@ -210,7 +210,8 @@ def main(argv=None) -> dict:
     args, checkpoints, controllers = parse_args(argv)
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
+    resolved = dict(asdict(args), matcher_config=matcher_config(args.matcher).to_record())
+    (args.out / "config.json").write_text(json.dumps(resolved, default=str, indent=2))
     make_env = partial(make_servo_env, args.matcher, variant=args.variant, history=args.history,
                        scale_source=args.scale_source, relocalise=args.relocalise)
     if args.ray is not None:

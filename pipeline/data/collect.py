@@ -72,7 +72,8 @@ class CollectConfig:
         """The settings that define what a recorded frame means (all of them): a resumed collection
         must use the dataset's (``DemoWriter(settings=...)``)."""
         return asdict(self) | scale_settings(self.num_axes, self.relocalise) | dict(
-            matcher=matcher_config(self.matcher).to_record(), control_mode=self.control_mode or CONTROL_MODES[self.variant])
+            matcher=matcher_config(self.matcher).to_record(),
+            control_mode=self.control_mode or CONTROL_MODES[self.variant])
 
 
 PROBE_ACTION = 1.0

@@ -74,7 +74,8 @@ class MatcherConfig:
         object.__setattr__(self, "scales", tuple(sorted(float(s) for s in self.scales)))
         if self.method == "single_layer":
             fused_only = [name for name in ("taps", "tap_weights", "tap_centrings", "verification", "look_alikes",
-                                            "cascade") if getattr(self, name)] + (["parts"] if self.parts != "whole" else [])
+                                            "cascade") if getattr(self, name)]
+            fused_only += ["parts"] if self.parts != "whole" else []
             if fused_only:
                 raise ValueError(f"{', '.join(fused_only)} need method='fused' (the single layer has one tap and "
                                  "no second pass)")
@@ -128,7 +129,8 @@ class MatcherConfig:
             if preset == self:
                 return name
         def differing(preset: MatcherConfig) -> list[str]:
-            return [f"{f.name}={getattr(self, f.name)}" for f in fields(self) if getattr(self, f.name) != getattr(preset, f.name)]
+            return [f"{f.name}={getattr(self, f.name)}" for f in fields(self)
+                    if getattr(self, f.name) != getattr(preset, f.name)]
         nearest = min((name for name, preset in PRESETS.items() if preset.method == self.method),
                       key=lambda name: len(differing(PRESETS[name])))
         return f"{nearest}({', '.join(differing(PRESETS[nearest]))})"

@@ -316,6 +316,7 @@ def train(cfg: TrainConfig) -> dict:
             agent.save(cfg.out / "agent_bc.pt")  # the BC-only baseline
         sampler = MixedSampler(demos, online, cfg.warmstart.demo_fraction)
     (cfg.out / "config.json").write_text(json.dumps(dict(asdict(cfg), agent_config=asdict(agent.cfg),
+                                                         matcher_config=matcher_config(cfg.matcher).to_record(),
                                                          resumes=logs.get("resumes", [])), default=str, indent=2))
 
     if not logs["evals"]:
