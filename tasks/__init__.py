@@ -5,6 +5,7 @@ with ManiSkill, so ``gym.make("UR5eVisualServo-v1")`` works afterwards.
 """
 
 from tasks.ur5e import UR5eWristCam  # noqa: F401  (registers the agent)
-from tasks.visual_servo import VARIANTS, UR5eVisualServoEnv, Variant  # noqa: F401  (registers the task)
+from tasks.variants import VARIANT_CONFIGS, VARIANTS, Variant, VariantConfig  # noqa: F401
+from tasks.visual_servo import UR5eVisualServoEnv  # noqa: F401  (registers the task)
 
 ENV_ID = "UR5eVisualServo-v1"
