@@ -1,12 +1,14 @@
-"""Geometry and materials of the ``realistic`` scenes of UR5eVisualServo-v1 (textured table,
-textured primitives and cards, clutter); the task (tasks/visual_servo.py) decides where they go.
+"""Geometry and materials of UR5eVisualServo-v1's objects: the sizes of every object kind (flat and
+textured scenes alike) and the textured table, primitives, cards and clutter of the ``realistic``
+scenes; the scene builders (tasks/scenes.py) assemble them, the task decides where they go.
 
 A SAPIEN material with a ``base_color_texture`` takes its albedo from that texture alone, mapped
-through the shape's UV coordinates (its ``base_color`` is ignored, see SAPIEN's
-``vulkan_shader/default/gbuffer.frag``), so tints are baked into the texture (``tasks/textures.py``). SAPIEN's built-in box, sphere and capsule meshes carry
-UVs (each box face shows the whole texture); its cylinder mesh does not, so textured cylinders and
-the table top are triangle meshes built here (``RenderShapeTriangleMesh`` with UVs, attached in a
-``RenderBodyComponent`` the way ManiSkill's ground is, ``mani_skill/utils/building/ground.py``).
+through the shape's UV coordinates (its ``base_color`` is ignored by SAPIEN's default G-buffer
+shader), so tints are baked into the texture (``tasks/textures.py``). SAPIEN's built-in box, sphere
+and capsule meshes carry UVs (each box face shows the whole texture); its cylinder mesh does not,
+so textured cylinders and the table top are triangle meshes built here (``RenderShapeTriangleMesh``
+with UVs, attached in a ``RenderBodyComponent`` the way ManiSkill builds its ground,
+``mani_skill.utils.building.ground``).
 Sizes are metres; every object's frame is at its centre, z up, resting on the table at z = rest height.
 """
 

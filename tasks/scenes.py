@@ -42,6 +42,11 @@ def random_colours(rng: np.random.RandomState, n: int) -> np.ndarray:
     return table[k]
 
 
+def clutter_parking(k: int) -> tuple[float, float, float]:
+    """Position (m) where clutter strip k waits under the table, out of sight."""
+    return (0.45, 0.0, -1.0 - 0.1 * k)
+
+
 def object_name(j: int) -> str:
     """Name of object j of the layout: ``target`` first, then ``distractor_<j - 1>``."""
     return "target" if j == 0 else f"distractor_{j - 1}"
@@ -211,7 +216,7 @@ class TexturedScene:
         for k in range(env.num_clutter):
             per_env = [self._build_textured("card", dict(half_size=[*self._clutter_half[i, k], rs.CARD_HALF_THICKNESS]),
                                             bank.object_images[textures[i, k]], tints[i, k], i,
-                                            f"clutter_{k}_env_{i}", z=-1.0 - 0.1 * k)
+                                            f"clutter_{k}_env_{i}", z=clutter_parking(k)[2])
                        for i in range(env.num_envs)]
             clutter.append(Actor.merge(per_env, name=f"clutter_{k}"))
         return clutter

@@ -101,7 +101,7 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 from mani_skill.utils.structs.types import SimConfig
 
-from tasks.scenes import OBJECT_KINDS  # noqa: F401  (re-exported: callers import it from here)
+from tasks.scenes import OBJECT_KINDS, clutter_parking  # noqa: F401  (OBJECT_KINDS: re-exported)
 from tasks.ur5e import (CAMERA_OPTICAL_LINK, HOME_QPOS, OPTICAL_TO_CAMERA_LINK, WRIST_CAMERA_FOV, WRIST_CAMERA_SIZE,
                         WRIST_CAMERA_UID, UR5eWristCam, camera_height_qpos)
 from tasks.variants import (CONTROL_MODES, REALISTIC_SCENE_VARIANTS, UNCALIBRATED_VARIANTS,  # noqa: F401  (re-exported)
@@ -194,9 +194,9 @@ class UncalibratedCamera:
         """(num_envs, 3, 3) true intrinsics (px)."""
 
     def install(self, seeds):
-        """Draw each env's mount from its own stream of its episode seed (``seeds``: one per env), and hand the wrist camera's
-        pose on ``camera_link`` and its field of view to the agent, whose sensor config ManiSkill reads
-        after ``_load_scene``."""
+        """Draw each env's mount from its own stream of its episode seed (``seeds``, one per env), and
+        hand the wrist camera's pose on ``camera_link`` and its field of view to the agent, whose
+        sensor config ManiSkill reads after ``_load_scene``."""
         env = self.env
         draws = np.stack([self.mount.sample(seed) for seed in seeds])
         rotations = np.stack([mount_rotation(*np.deg2rad(d[:3])) for d in draws])  # true optical in nominal optical
@@ -394,6 +394,7 @@ class UR5eVisualServoEnv(BaseEnv):
 
     # ------------------------------------------------------------------ episode
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        """The template phase, then the servo phase, of the envs ``env_idx`` (module docstring)."""
         b = len(env_idx)
         rng = self._batched_episode_rng[env_idx]
         n_obj = len(self.objects)
@@ -474,7 +475,7 @@ class UR5eVisualServoEnv(BaseEnv):
     def _hide_clutter(self, env_idx: torch.Tensor):
         """Park the clutter under the table (out of sight), as in the template phase."""
         for k, item in enumerate(self.clutter):
-            p = torch.tensor([[0.45, 0.0, -1.0 - 0.1 * k]], device=self.device).expand(len(env_idx), 3)
+            p = torch.tensor([clutter_parking(k)], device=self.device).expand(len(env_idx), 3)
             item.set_pose(Pose.create_from_pq(p))
         self.sync_gpu_state()
 
@@ -522,8 +523,8 @@ class UR5eVisualServoEnv(BaseEnv):
         return self.agent.robot.links_map[CAMERA_OPTICAL_LINK].pose
 
     def home_ground_xy(self) -> np.ndarray:
-        """(2,) xy (m) of the table point under env 0's camera_optical origin (at the home pose: the
-        home camera's optical centre)."""
+        """(2,) xy (m) of env 0's camera_optical origin: the table point under the home camera's
+        optical centre while the arm is at (or straight above) its home pose."""
         p = self.camera_pose().p[0].cpu().numpy()
         return p[:2]
 

@@ -10,7 +10,8 @@ from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
 from tasks import ENV_ID
 from tasks.ur5e import CAMERA_OPTICAL_LINK, HOME_QPOS, UR5eWristCam
-from tasks.visual_servo import TEMPLATE_SIZE, UR5eVisualServoEnv
+from tasks.visual_servo import (CONTROL_MODES, REALISTIC_SCENE_VARIANTS, TEMPLATE_SIZE, UNCALIBRATED_VARIANTS,
+                                VARIANTS, UR5eVisualServoEnv, variant_action_dim)
 
 DH_D = [0.1625, 0, 0, 0.1333, 0.0997, 0.0996]
 DH_A = [0, -0.425, -0.3922, 0, 0, 0]
@@ -53,6 +54,20 @@ def servo_with_true_error(env, obs, steps, gain=10.0):
         if out[2].any() or out[3].any():
             break
     return out
+
+
+def test_the_variant_table_gives_the_names_derived_from_it():
+    assert VARIANTS == ("default", "realistic", "uncalibrated", "hard")
+    assert CONTROL_MODES == {"default": "pd_tool_vel", "realistic": "pd_tool_vel_z", "uncalibrated": "pd_tool_vel",
+                             "hard": "pd_tool_vel_z"}
+    assert [variant_action_dim(v) for v in VARIANTS] == [2, 3, 2, 3]
+    assert variant_action_dim("default", "pd_tool_vel_z") == 3
+    assert REALISTIC_SCENE_VARIANTS == ("realistic", "hard") and UNCALIBRATED_VARIANTS == ("uncalibrated", "hard")
+    task = UR5eVisualServoEnv
+    assert (task.SPAWN_HALF_RANGE, task.REALISTIC_SPAWN_HALF_RANGE, task.UNCALIBRATED_TARGET_HALF_RANGE,
+            task.HARD_TARGET_HALF_RANGE) == (0.11, 0.10, 0.075, 0.05)
+    assert (task.START_HEIGHT_RANGE, task.HEIGHT_TOL, task.NUM_CLUTTER) == ((0.22, 0.42), 0.01, 3)
+    assert (task.MOUNT_PSI_RANGE, task.MOUNT_TILT_MAX, task.FOCAL_FACTOR_RANGE) == ((-180.0, 180.0), 3.0, (0.8, 1.25))
 
 
 def test_flange_forward_kinematics_matches_dh(env):
