@@ -22,9 +22,13 @@ def modules() -> dict[str, Path]:
 
 def imported(path: Path, known: set[str]) -> set[str]:
     """The project modules ``path`` imports anywhere in its body (``from a.b import c``: ``a.b.c`` if
-    that is a module, else ``a.b``)."""
+    that is a module, else ``a.b``), except under ``if TYPE_CHECKING:``, which never runs."""
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING":
+            node.body = []
     found = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             found |= {alias.name for alias in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
@@ -77,8 +81,10 @@ def test_the_cycle_finder_finds_a_planted_cycle():
 
 def test_the_graph_sees_imports_inside_functions(tmp_path):
     source = tmp_path / "m.py"
-    source.write_text("def f():\n    from pipeline.rollout import run_episode\n    import tasks.ur5e\n")
-    assert imported(source, {"pipeline.rollout", "tasks.ur5e", "tasks"}) == {"pipeline.rollout", "tasks.ur5e"}
+    source.write_text("def f():\n    from pipeline.rollout import run_episode\n    import tasks.ur5e\n"
+                      "if TYPE_CHECKING:\n    from pipeline.viz import x\n")
+    assert imported(source, {"pipeline.rollout", "tasks.ur5e", "tasks", "pipeline.viz"}) == {"pipeline.rollout",
+                                                                                           "tasks.ur5e"}
 
 
 def test_no_import_cycle_among_the_project_modules():
