@@ -29,8 +29,9 @@ from tqdm import tqdm
 import tasks
 from pipeline.perception import DeepNCCMatcher, TemplateMatcher
 from pipeline.perception.base import TemplateContext
-from pipeline.servo_state import goal_contexts
+from pipeline.perception.explanation import example_rows
 from pipeline.rollout import run_episode
+from pipeline.servo_state import goal_contexts
 from pipeline.stats import wilson_interval
 from pipeline.viz import save_match_explanations
 

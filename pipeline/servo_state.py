@@ -104,7 +104,7 @@ def scale_matcher_problem(action_dim: int, name: str, estimates_scale: bool) -> 
     if action_dim != SCALE_ACTION_DIM or estimates_scale:
         return None
     return (f"a {SCALE_ACTION_DIM}-axis action (v_z) puts the scale error in the state, which needs a matcher that "
-            f"estimates scale ({', '.join(SCALE_PRESETS)}); {name!r} does not")
+            f"estimates scale ({', '.join(SCALE_PRESETS)}); {name!r} does not: pass --matcher with one of them")
 
 
 def relocalise_problem(action_dim: int, scale_source: str, relocalise: int | None) -> str | None:

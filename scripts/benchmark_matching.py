@@ -207,6 +207,7 @@ def main_pairs(args, config: dict) -> None:
             explained_pairs(matcher, pairs, results[name]["iou"], args.out / f"explained_{name}.png", args.examples)
         methods[name] = {k: round(results[name][k], 4 if k != "ms_per_match" else 2)
                          for k in ("auc", "hit_rate", "ms_per_match")}
+        results[name]["config"] = matcher.config.to_record()
         print(f"{name}: success AUC {methods[name]['auc']:.3f}, centre in box {methods[name]['hit_rate']:.3f}, "
               f"{methods[name]['ms_per_match']:.1f} ms per match")
     write_json(args.out / "results.json", dict(config=config, n_pairs=len(pairs), skipped=skipped, methods={

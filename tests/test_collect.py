@@ -24,7 +24,8 @@ import collect_demos
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("demos") / "servo"
-    summary = collect_demos.main(["--episodes", "2", "--root", str(root), "--seed", "3"])
+    # clean demos (the recipe's DART noise is 0.3): the expert's own precision, and labels = executed actions
+    summary = collect_demos.main(["--episodes", "2", "--root", str(root), "--seed", "3", "--noise", "0"])
     return root, summary
 
 
@@ -47,7 +48,8 @@ def test_summary_and_dataset_agree(dataset):
     assert summary["requested"] == 2 and summary["interrupted"] is False and summary["error"] is None
     run = json.loads((root / "collect_runs.json").read_text())[0]
     assert run["seeds"] == [3, 4] and run["first_episode"] == 0
-    assert run["settings"] == CollectConfig().data_settings()
+    assert run["settings"] == CollectConfig(noise=0.0).data_settings()
+    assert run["settings"]["matcher"] == CollectConfig().data_settings()["matcher"]  # the recipe's, as a record
 
 
 def test_replaying_recorded_actions_reproduces_recorded_states(dataset):
@@ -57,7 +59,7 @@ def test_replaying_recorded_actions_reproduces_recorded_states(dataset):
     episode = np.asarray(columns["episode_index"])
     states = np.stack(columns["observation.state"])[episode == 0]
     actions = np.stack(columns["action"])[episode == 0]
-    env = make_demo_env(CollectConfig())
+    env = make_demo_env(CollectConfig(noise=0.0))
     try:
         obs, _ = env.reset(seed=3)
         replayed = [obs["state"][0].numpy()]
@@ -89,7 +91,7 @@ def test_resume_appends_with_the_next_seeds(tmp_path):
     assert LeRobotDataset("local/resumed", root=root).meta.total_episodes == 2
     before = tree_digest(root)
     for flags, setting in ((["--matcher", "pixel_ncc"], "matcher"), (["--num-distractors", "0"], "num_distractors"),
-                           (["--noise", "0.3"], "noise")):
+                           (["--noise", "0"], "noise")):  # the recipe's noise is 0.3
         with pytest.raises(SystemExit, match=f"other settings:\n  {setting}: dataset"):
             collect_demos.main(["--episodes", "1", "--root", str(root), "--resume", *flags])
     with pytest.raises(SystemExit, match="already holds episodes of seeds 10..11"):
@@ -130,3 +132,19 @@ def test_sigint_keeps_finished_episodes(tmp_path):
     assert 1 <= ds.meta.total_episodes == summary["dataset_episodes"] == summary["episodes"] < 200
     assert json.loads((root / "collect_runs.json").read_text())[0]["seeds"] == list(range(summary["episodes"]))
     assert len(ds) == ds.meta.total_frames
+
+
+def test_the_variant_s_recipe_is_the_command_line_s_defaults():
+    """``--variant X`` makes X's recipe the defaults (episodes, root, every data setting); a flag changes its
+    own field only."""
+    from pipeline.recipes import RECIPES, demos_root
+
+    args = collect_demos.parse_args([])
+    assert (args.episodes, args.root, args.data) == (50, Path("datasets/default_demos"), CollectConfig())
+    for variant, recipe in RECIPES.items():
+        args = collect_demos.parse_args(["--variant", variant])
+        assert args.data == CollectConfig.for_variant(variant) and args.data.variant == variant
+        assert (args.episodes, args.root) == (recipe.demo_episodes, Path(demos_root(variant)))
+    args = collect_demos.parse_args(["--variant=realistic", "--noise", "0", "--relocalise", "4"])
+    assert args.data == CollectConfig.for_variant("realistic", noise=0.0, relocalise=4)
+    assert args.data.matcher == "robust"  # the recipe's, left unset

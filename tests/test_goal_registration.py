@@ -11,6 +11,7 @@ import torch
 
 from pipeline.perception.goal_registration import GoalRegistration
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))  # collect_demos, evaluate, ...
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts" / "bench"))
 
 
@@ -101,7 +102,7 @@ def test_realistic_scale_error_follows_the_camera_height():
 
     env = gym.make(tasks.ENV_ID, variant="realistic", obs_mode="rgb")
     task = env.unwrapped
-    matcher, registration = make_matcher("hncc_mobilenet_v2"), GoalRegistration()
+    matcher, registration = make_matcher("scale"), GoalRegistration()
     heights = HOME_CAMERA_HEIGHT + np.array([-0.02, -0.01, 0.0, 0.01, 0.02])
     errors = []
     for seed in range(6):
@@ -139,24 +140,31 @@ def test_demos_of_a_three_axis_variant_record_their_scale_source_and_old_ones_ar
     from pipeline.data.collect import CollectConfig
     from pipeline.rl.demos import check_demo_settings
 
-    assert CollectConfig(variant="realistic").data_settings()["scale_source"] == "goal_registration"
+    from pipeline.perception import PRESETS
+
+    assert CollectConfig.for_variant("realistic").data_settings()["scale_source"] == "goal_registration"
     assert "scale_source" not in CollectConfig().data_settings()  # 2-axis states hold no e_s
-    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=dict(variant="realistic", history=0))]))
-    with pytest.raises(ValueError, match="scale_source 'matcher' .demos. vs 'goal_registration'.*recorded again"):
-        check_demo_settings(tmp_path, variant="realistic", history=0, scale_source="goal_registration")
+    matcher = PRESETS["robust"].to_record()
+    settings = dict(variant="realistic", history=0, matcher=matcher, scale_source="matcher")
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=settings)]))
+    with pytest.raises(ValueError, match="scale_source 'matcher' .demos. vs 'goal_registration'.*collect_demos.py"):
+        check_demo_settings(tmp_path, variant="realistic", history=0, matcher=matcher, scale_source="goal_registration")
+    check_demo_settings(tmp_path, variant="realistic", history=0, matcher=matcher, scale_source="matcher")
 
 
 def test_demos_recorded_without_relocalisation_are_refused_by_an_agent_that_relocalises(tmp_path):
     import json
 
     from pipeline.data.collect import CollectConfig
+    from pipeline.perception import PRESETS
     from pipeline.servo_state import scale_settings
     from pipeline.rl.demos import check_demo_settings
 
-    assert CollectConfig(variant="realistic").data_settings()["relocalise"] == 8  # the 3-axis default
-    assert CollectConfig(variant="realistic", relocalise=0).data_settings()["relocalise"] == 0
+    assert CollectConfig.for_variant("realistic").data_settings()["relocalise"] == 8  # the realistic recipe's
+    assert CollectConfig.for_variant("realistic", relocalise=0).data_settings()["relocalise"] == 0
     assert "relocalise" not in scale_settings(2)
-    settings = dict(variant="realistic", history=0, scale_source="goal_registration")  # a log from before the option
+    settings = dict(variant="realistic", history=0, scale_source="goal_registration", relocalise=0,
+                    matcher=PRESETS["robust"].to_record())  # recorded with relocalisation off
     (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=settings)]))
     check_demo_settings(tmp_path, variant="realistic", relocalise=0)
     with pytest.raises(ValueError, match="relocalise 0 .demos. vs 8 .agent.*--relocalise"):
@@ -166,7 +174,7 @@ def test_demos_recorded_without_relocalisation_are_refused_by_an_agent_that_relo
 def test_a_realistic_run_trained_on_the_matcher_scale_is_not_resumed(tmp_path):
     from pipeline.rl.train import ResumeMismatchError, TrainConfig, _resume_changes, run_settings
 
-    cfg = TrainConfig(variant="realistic", out=tmp_path)
+    cfg = TrainConfig.for_variant("realistic", out=tmp_path)
     assert run_settings(cfg)["scale_source"] == "goal_registration"
     assert "scale_source" not in run_settings(TrainConfig())
     old = {k: v for k, v in run_settings(cfg).items() if k != "scale_source"}  # a checkpoint from before
@@ -175,44 +183,51 @@ def test_a_realistic_run_trained_on_the_matcher_scale_is_not_resumed(tmp_path):
     assert _resume_changes(cfg, dict(settings=run_settings(cfg))) == {}
 
 
-def test_demos_and_runs_record_the_hncc_settings_and_demos_from_an_older_hncc_are_refused(tmp_path):
+def test_demos_and_runs_record_the_matcher_s_configuration_and_demos_of_another_or_of_a_name_are_refused(tmp_path):
     import json
+    import re
 
     from pipeline.data.collect import CollectConfig
-    from pipeline.perception import matcher_settings
-    from pipeline.rl.demos import check_demo_settings
-    from pipeline.rl.train import DemoSettingsError, TrainConfig, run_settings, train
+    from pipeline.perception import PRESETS
+    from pipeline.rl.demos import DemoSettingsError, check_demo_settings, recorded_settings
+    from pipeline.rl.train import TrainConfig, run_settings, train
 
-    hncc = matcher_settings("hncc_mobilenet_v2")
-    assert hncc["hncc_taps"] == "1,4.conv.0,7.conv.0" and hncc["hncc_verification"] == "3,0.8,2.0,8,16,10.0,image"
-    assert matcher_settings("cnn_mobilenet_v2") == {}
-    assert CollectConfig(variant="realistic").data_settings().items() >= hncc.items()
-    assert "hncc_taps" not in CollectConfig().data_settings()  # the default task's matcher is not hncc
-    assert run_settings(TrainConfig(variant="realistic", out=tmp_path)).items() >= hncc.items()
-    agent = dict(variant="realistic", history=0, scale_source="goal_registration", **hncc)
+    robust = PRESETS["robust"].to_record()
+    assert robust["taps"] == ["1", "4.conv.0", "7.conv.0"] and robust["verification"]["candidates"] == 5
+    assert CollectConfig.for_variant("realistic").data_settings()["matcher"] == robust
+    assert CollectConfig().data_settings()["matcher"] == PRESETS["paper"].to_record()  # the default task's: the paper's
+    assert run_settings(TrainConfig.for_variant("realistic", out=tmp_path))["matcher"] == robust
+    agent = dict(variant="realistic", history=0, scale_source="goal_registration", matcher=robust)
     old = dict(variant="realistic", history=0, scale_source="goal_registration", matcher="hncc_mobilenet_v2")
-    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old)]))  # stem taps, no verification
-    with pytest.raises(ValueError, match="hncc_taps '0,4.conv.0,7.conv.0' .demos. vs '1,4.conv.0,7.conv.0'.*recorded again"):
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old)]))  # a matcher recorded by name
+    assert recorded_settings(tmp_path) == old
+    fix = f"python scripts/collect_demos.py --variant realistic --root {tmp_path} --overwrite"
+    with pytest.raises(DemoSettingsError, match="recorded before matchers were recorded as configurations.*"
+                                                + re.escape(fix)):
         check_demo_settings(tmp_path, **agent)
-    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old | dict(hncc_taps=hncc["hncc_taps"]))]))
-    with pytest.raises(DemoSettingsError, match="hncc_verification 'none' .demos. vs '3,0.8.*recorded again"):
+    other = old | dict(matcher=PRESETS["scale"].to_record())  # the whole template, no look-alikes
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=other)]))
+    with pytest.raises(DemoSettingsError) as error:
         check_demo_settings(tmp_path, **agent)
+    message = str(error.value)
+    assert "matcher.parts 'whole' (demos) vs 'halves' (agent)" in message and "matcher.look_alikes None (demos)" in message
+    assert "matcher.verification" in message and "matcher.taps" not in message  # only the fields that differ
     run = tmp_path / "run"
-    with pytest.raises(DemoSettingsError, match="hncc_verification"):  # train() refuses them before it writes
-        train(TrainConfig(variant="realistic", bc_warmstart=True, demos=tmp_path, out=run))
+    with pytest.raises(DemoSettingsError, match="matcher.parts"):  # train() refuses them before it writes
+        train(TrainConfig.for_variant("realistic", bc_warmstart=True, demos=tmp_path, out=run))
     assert not run.exists()
-    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old | hncc)]))
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=old | dict(matcher=robust))]))
     check_demo_settings(tmp_path, **agent)
 
 
 def test_relocalisation_finds_the_target_that_the_template_alone_misses():
-    """Held-out realistic episode 1,000,007: on the first frame the hncc matcher picks another object
+    """Held-out realistic episode 1,000,007: on the first frame the scale matcher picks another object
     165 px away (the small, dark, partly covered target is its 4th place). The goal registration
     scores the target's place 0.90 and the match not at all, so relocalisation moves the match onto
     the target; on a clear frame (1,000,001) it leaves the match alone. Off, nothing changes."""
     from pipeline.servo_env import make_servo_env
 
-    env = make_servo_env("hncc_mobilenet_v2", variant="realistic")  # on by default where it applies
+    env = make_servo_env("scale", variant="realistic")  # on by default where it applies
     try:
         assert env.relocalise == 8
         def first_match_error(seed: int, relocalised: bool | None) -> float:
@@ -227,7 +242,7 @@ def test_relocalisation_finds_the_target_that_the_template_alone_misses():
     finally:
         env.close()
     with pytest.raises(ValueError, match="scale_source='goal_registration'"):
-        make_servo_env("hncc_mobilenet_v2", variant="default", relocalise=8)
+        make_servo_env("scale", variant="default", relocalise=8)
 
 
 def test_a_match_that_jumps_to_a_look_alike_gives_way_to_the_place_near_the_last_match(monkeypatch):
@@ -241,9 +256,9 @@ def test_a_match_that_jumps_to_a_look_alike_gives_way_to_the_place_near_the_last
     from pipeline.rollout import run_episode
     from pipeline.servo_env import make_servo_env
 
-    from pipeline.perception import servo_state
+    from pipeline import servo_state
 
-    env = make_servo_env("hncc_mobilenet_v2_halves_lookalikes", variant="realistic")
+    env = make_servo_env("robust", variant="realistic")
     try:
         policy = make_controller("ibvs", env)
         episode = run_episode(env, policy, 1_000_073, record=True, max_steps=16)
@@ -268,7 +283,7 @@ def test_the_servo_env_reports_which_steps_the_cascade_escalated_and_episodes_co
     from pipeline.rollout import run_episode, summarize
     from pipeline.servo_env import make_servo_env
 
-    env = make_servo_env("hncc_mobilenet_v2_halves_lookalikes_cascade", variant="realistic")
+    env = make_servo_env("robust_cascade", variant="realistic")
     try:
         obs, _ = env.reset(seed=1_000_073)
         assert obs["escalated"].dtype == torch.bool and tuple(obs["escalated"].shape) == (1,)
@@ -283,10 +298,12 @@ def test_the_servo_env_reports_which_steps_the_cascade_escalated_and_episodes_co
 
 def test_the_servo_env_gives_a_context_matcher_the_goal_image_and_its_look_alikes_find_the_target():
     """The same episode, 1,000,007, relocalisation off: prepared in its goal image, the look-alikes
-    matcher explains away the object that hncc takes and finds the target on the first frame."""
+    matcher explains away the object that the scale preset takes and finds the target on the first frame."""
+    from pipeline.perception import PRESETS
+    from pipeline.perception.hierarchical import LOOK_ALIKES
     from pipeline.servo_env import make_servo_env
 
-    env = make_servo_env("hncc_mobilenet_v2_lookalikes", variant="realistic", relocalise=0)
+    env = make_servo_env(PRESETS["scale"].replace(look_alikes=LOOK_ALIKES), variant="realistic", relocalise=0)
     try:
         obs, _ = env.reset(seed=1_000_007)
         assert len(env._templates.look_alikes) == 1 and env._templates.look_alikes[0].count == 4
@@ -327,22 +344,23 @@ def test_every_script_refuses_a_matcher_without_a_scale_estimate_on_a_three_axis
     for parse, extra in ((evaluate.parse_args, ["--controllers", "ibvs", "--out", str(out)]),
                          (train_sac.parse_args, ["--out", str(out)]),
                          (collect_demos.parse_args, ["--root", str(out)])):
-        for matcher in ("cnn_mobilenet_v2", "cnn_mobilenet_v2_verified", "pixel_ncc"):
-            with pytest.raises(SystemExit, match=f"--variant realistic --matcher {matcher}: .*estimates scale.*"
-                                                 f"leave --matcher out"):
+        for matcher in ("paper", "paper_verified", "pixel_ncc"):
+            with pytest.raises(SystemExit, match=rf"--variant realistic --matcher {matcher}: .*estimates scale "
+                                                 rf"\(scale, robust, robust_cascade\); '{matcher}' does not"):
                 parse(["--variant", "realistic", "--matcher", matcher, *extra])
-        parse(["--variant", "realistic", "--matcher", "hncc_mobilenet_v2", *extra])
-        parse(["--variant", "default", "--matcher", "cnn_mobilenet_v2_verified", *extra])  # 2-axis: any matcher
+        parse(["--variant", "realistic", "--matcher", "scale", *extra])
+        parse(["--variant", "default", "--matcher", "paper_verified", *extra])  # 2-axis: any matcher
     assert not out.exists()
 
 
 def test_evaluate_draws_what_the_registration_compared_on_three_axis_variants_only_and_explains_failures(tmp_path):
-    """Held-out 1,000,118 fails under IBVS on the realistic scenes: besides the registration picture, its
-    re-run is drawn (failed_ibvs_SEED.png) and the matcher explains its matches (explained_ibvs_SEED.png), as
-    the default task's cnn_mobilenet_v2 does."""
+    """Held-out 1,000,118 fails under IBVS on the realistic scenes with the scale preset (the realistic recipe's
+    robust one finds its half-hidden target): besides the registration picture, its re-run is drawn
+    (failed_ibvs_SEED.png) and the matcher explains its matches (explained_ibvs_SEED.png), as the default task's
+    paper matcher does."""
     import evaluate
 
-    evaluate.main(["--variant", "realistic", "--controllers", "ibvs", "--episodes", "1", "--seed-offset", "1000118",
+    evaluate.main(["--variant", "realistic", "--matcher", "scale", "--controllers", "ibvs", "--episodes", "1", "--seed-offset", "1000118",
                    "--threads", "1", "--out", str(tmp_path / "realistic")])
     for picture in ("registration_ibvs.png", "failed_ibvs_1000118.png", "explained_ibvs_1000118.png"):
         assert (tmp_path / "realistic" / picture).stat().st_size > 0
@@ -357,12 +375,13 @@ def test_evaluate_draws_what_the_registration_compared_on_three_axis_variants_on
 
 def test_a_failed_episode_replays_step_for_step_with_its_images_and_its_lost_steps():
     """The evaluation records no images but the first episode's; a failed one is run again for its pictures.
-    IBVS on held-out 1,000,118 (its target starts hidden under a clutter object, so the match is elsewhere from the
-    first frame) replays action for action on the same env, now with one image per step and the reset."""
+    IBVS on held-out 1,000,118 with the scale preset (its target starts hidden under a clutter object, so the match
+    is elsewhere from the first frame) replays action for action on the same env, now with one image per step and
+    the reset."""
     from pipeline.evaluation import evaluate, lost_steps, make_controller, replay_recorded, replays
     from pipeline.servo_env import make_servo_env
 
-    env = make_servo_env(None, variant="realistic")
+    env = make_servo_env("scale", variant="realistic")
     try:
         _, [episode] = evaluate(env, make_controller("ibvs", env), 1, 1_000_118)
         replay = replay_recorded(env, make_controller("ibvs", env), episode)

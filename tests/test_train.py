@@ -4,12 +4,14 @@ import csv
 import dataclasses
 import json
 import os
+import re
 import shutil
 import sys
 from pathlib import Path
 
 import pytest
 
+from pipeline.perception import PRESETS
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
@@ -67,8 +69,9 @@ def test_tiny_warm_start_run_writes_logs_plots_and_resumes(tmp_path, demos):
     before = snapshot(out)
     changed = tiny(out, demos, 3)
     changed = dataclasses.replace(changed, matcher="pixel_ncc", sac=dataclasses.replace(changed.sac, utd_ratio=2))
-    with pytest.raises(ResumeMismatchError, match=r"matcher: run 'cnn_mobilenet_v2', requested 'pixel_ncc'\n  "
-                                                  r"sac.utd_ratio: run 1, requested 2"):
+    expected = (f"matcher: run {PRESETS['paper'].to_record()!r}, requested {PRESETS['pixel_ncc'].to_record()!r}\n  "
+                "sac.utd_ratio: run 1, requested 2")  # the matchers' full configurations
+    with pytest.raises(ResumeMismatchError, match=re.escape(expected)):
         train(changed)
     assert snapshot(out) == before
 
@@ -95,15 +98,25 @@ def test_bc_only_run_with_no_online_episodes_evaluates_the_clone(tmp_path, demos
     assert recorded == json.loads(json.dumps(dataclasses.asdict(SACAgent.load(out / "agent.pt").cfg)))
 
 
-def test_warm_start_settings_differ_by_variant_only_where_left_unset():
+def test_warm_start_settings_differ_by_variant_only_where_left_unset(tmp_path):
+    """The warm start's settings are the variant's recipe's; a flag changes its own field and leaves the
+    recipe's others."""
+    import train_sac
     from pipeline.rl.train import WarmStartConfig, warmstart_overrides
 
-    default = warmstart_overrides(WarmStartConfig(), "default")
+    default = warmstart_overrides(WarmStartConfig())
     assert default == dict(bc_weight=2.5, goal_rest_weight=10.0, prior_weight=0.0, previous_action_noise=0.0)
-    realistic = warmstart_overrides(WarmStartConfig(), "realistic")
-    assert realistic["prior_weight"] == 2.5 and realistic["previous_action_noise"] == 0.5
-    assert warmstart_overrides(WarmStartConfig(prior_weight=0.0), "realistic")["prior_weight"] == 0.0
-    assert warmstart_overrides(WarmStartConfig(previous_action_noise=0.2), "default")["previous_action_noise"] == 0.2
+    assert warmstart_overrides(TrainConfig().warmstart) == default
+    realistic = warmstart_overrides(TrainConfig.for_variant("realistic").warmstart)
+    assert realistic == default | dict(prior_weight=2.5, previous_action_noise=0.5)
+    out = ["--out", str(tmp_path / "w")]
+    assert warmstart_overrides(train_sac.parse_args(["--variant", "realistic", *out]).warmstart) == realistic
+    flagged = warmstart_overrides(train_sac.parse_args(["--variant", "realistic", "--warmstart.prior-weight", "0", *out])
+                                  .warmstart)
+    assert flagged == realistic | dict(prior_weight=0.0)  # the recipe's previous-action noise stays
+    flagged = warmstart_overrides(train_sac.parse_args(["--warmstart.previous-action-noise", "0.2", *out]).warmstart)
+    assert flagged == default | dict(previous_action_noise=0.2)
+    assert not (tmp_path / "w").exists()
 
 
 def test_sac_options_that_the_warm_start_sets_are_refused_with_its_own_option(tmp_path, demos):
@@ -122,34 +135,32 @@ def test_sac_options_that_the_warm_start_sets_are_refused_with_its_own_option(tm
 
 
 def test_demos_of_another_matcher_are_refused_before_anything_is_written(tmp_path, demos):
-    """The fixture's demos hold cnn_mobilenet_v2 states (the default task's matcher, named in their run
-    log); an agent on pixel NCC states would be cloned from another state's actions."""
+    """The fixture's demos hold paper-matcher states (the default task's matcher, its configuration in their
+    run log); an agent on pixel NCC states would be cloned from another state's actions."""
     import train_sac
-    from pipeline.rl.demos import check_demo_settings
-    from pipeline.rl.train import DemoSettingsError
+    from pipeline.perception import matcher_config
+    from pipeline.perception.hierarchical import PART_VERIFICATIONS
+    from pipeline.rl.demos import DemoSettingsError, check_demo_settings, recorded_settings
 
+    assert recorded_settings(demos)["matcher"] == PRESETS["paper"].to_record()
     out = tmp_path / "other_matcher"
-    with pytest.raises(DemoSettingsError, match="matcher 'cnn_mobilenet_v2' .demos. vs 'pixel_ncc' .agent.*--matcher"):
+    with pytest.raises(DemoSettingsError, match="matcher.method 'single_layer' .demos. vs 'pixel_ncc' .agent.*--matcher"):
         train(dataclasses.replace(tiny(out, demos, 1), matcher="pixel_ncc"))
     assert not out.exists()
-    check_demo_settings(demos, matcher=train_sac.parse_args(["--demos", str(demos)]).matcher)  # the default passes
-    unnamed = tmp_path / "unnamed"  # a run log that leaves the matcher unnamed: the variant's default
+    default = train_sac.parse_args(["--demos", str(demos)]).matcher
+    check_demo_settings(demos, matcher=matcher_config(default).to_record())  # the default passes
+    unnamed = tmp_path / "unnamed"  # a run log that leaves the matcher unnamed: recorded before configurations
     unnamed.mkdir()
     (unnamed / "collect_runs.json").write_text(json.dumps([dict(settings=dict(variant="realistic", matcher=None))]))
-    check_demo_settings(unnamed, variant="realistic", matcher="hncc_mobilenet_v2")
-    with pytest.raises(DemoSettingsError, match="matcher 'hncc_mobilenet_v2' .demos. vs 'hncc_mobilenet_v2_halves'"):
-        check_demo_settings(unnamed, variant="realistic", matcher="hncc_mobilenet_v2_halves")
-
-
-def test_image_rotation_is_refused_where_the_camera_mount_is_unknown(tmp_path):
-    import train_sac
-
-    for variant in ("uncalibrated", "hard"):
-        with pytest.raises(SystemExit, match="--sac.mount-rotation-augment"):
-            train_sac.parse_args(["--variant", variant, "--sac.image-rotation-augment", "--out", str(tmp_path / "r")])
-    assert train_sac.parse_args(["--variant", "realistic", "--sac.image-rotation-augment",
-                                 "--out", str(tmp_path / "r")]).sac.image_rotation_augment
-    assert not (tmp_path / "r").exists()
+    with pytest.raises(DemoSettingsError, match=re.escape(f"python scripts/collect_demos.py --variant realistic "
+                                                          f"--root {unnamed} --overwrite")):
+        check_demo_settings(unnamed, variant="realistic", matcher=PRESETS["scale"].to_record())
+    scale = dict(variant="realistic", matcher=PRESETS["scale"].to_record())
+    (unnamed / "collect_runs.json").write_text(json.dumps([dict(settings=scale)]))
+    check_demo_settings(unnamed, variant="realistic", matcher=PRESETS["scale"].to_record())
+    halves = PRESETS["scale"].replace(parts="halves", verification=PART_VERIFICATIONS["halves"])
+    with pytest.raises(DemoSettingsError, match=re.escape("matcher.parts 'whole' (demos) vs 'halves' (agent)")):
+        check_demo_settings(unnamed, variant="realistic", matcher=halves.to_record())
 
 
 def test_final_error_comparison_pairs_episodes_by_seed():
@@ -165,3 +176,27 @@ def test_final_error_comparison_pairs_episodes_by_seed():
     assert comparison["sac"]["closer_than_reference"] == pytest.approx(0.75)  # seeds 0, 1, 3 closer; seed 2 not
     table = final_error_table(comparison, "bc")
     assert "| median (px) | 0.45 | 0.15 |" in table and "| episodes ending closer than bc | - | 75% |" in table
+
+
+def test_evaluate_refuses_a_checkpoint_whose_run_used_another_state_naming_the_flags(tmp_path):
+    """A run's config.json names its variant, matcher, history and relocalisation: an evaluation under
+    other ones would feed the agent another state, so evaluate.py exits naming them and the flags to pass."""
+    import evaluate
+
+    run = tmp_path / "realistic_warm_seed0"
+    run.mkdir()
+    agent = run / "agent.pt"
+    agent.write_bytes(b"")  # parse_args reads the run's config.json only
+    trained = dict(dataclasses.asdict(TrainConfig.for_variant("realistic", out=run)), matcher_config={})
+    (run / "config.json").write_text(json.dumps(trained, default=str))
+    out = ["--controllers", "checkpoint", "--out", str(tmp_path / "eval")]
+    with pytest.raises(SystemExit, match=re.escape(
+            "was trained with variant 'realistic', matcher 'robust', relocalise 8, this evaluation uses variant "
+            "'default', matcher 'paper', relocalise 0: pass --variant realistic --matcher robust --relocalise 8")):
+        evaluate.parse_args(["--checkpoint", str(agent), *out])
+    with pytest.raises(SystemExit, match=re.escape("was trained with matcher 'robust', this evaluation uses matcher "
+                                                   "'scale': pass --matcher robust")):
+        evaluate.parse_args(["--variant", "realistic", "--matcher", "scale", "--checkpoint", str(agent), *out])
+    args, checkpoints, _ = evaluate.parse_args(["--variant", "realistic", "--checkpoint", str(agent), *out])
+    assert checkpoints == {run.name: agent} and (args.matcher, args.relocalise) == ("robust", 8)  # the recipe's
+    assert not (tmp_path / "eval").exists()

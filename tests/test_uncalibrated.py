@@ -276,19 +276,23 @@ def test_history_is_part_of_the_dataset_schema_and_checked_against_the_agent(tmp
     import json
 
     from pipeline.data.schema import default_state_names
-    from pipeline.rl.demos import check_demo_settings
+    from pipeline.perception import PRESETS
+    from pipeline.rl.demos import DemoSettingsError, check_demo_settings
 
     assert default_state_names(2) == ["e_x", "e_y", "gamma", "a_prev_x", "a_prev_y"]
     names = default_state_names(2, history=2)
     assert names[:5] == ["e_x@t-2", "e_y@t-2", "gamma@t-2", "a_prev_x@t-2", "a_prev_y@t-2"]
     assert names[5] == "e_x@t-1" and names[-5:] == default_state_names(2)
-    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=dict(variant="uncalibrated", history=2))]))
+    paper = PRESETS["paper"].to_record()
+    settings = dict(variant="uncalibrated", history=2, matcher=paper)
+    (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=settings)]))
     check_demo_settings(tmp_path, variant="uncalibrated", history=2)
     check_demo_settings(tmp_path, variant="uncalibrated", history=0)  # demo_buffer keeps the last step
     with pytest.raises(ValueError, match="history 2 .demos. vs 3"):
         check_demo_settings(tmp_path, variant="uncalibrated", history=3)
     (tmp_path / "collect_runs.json").write_text(json.dumps([dict(settings=dict(variant="default"))]))
-    check_demo_settings(tmp_path, variant="default", history=0)  # a log from before ``history``: 0
+    with pytest.raises(DemoSettingsError, match="collect_demos.py --variant default"):  # a log from before both
+        check_demo_settings(tmp_path, variant="default", history=0)
 
 
 def test_hard_is_the_uncalibrated_mount_on_the_realistic_scenes():

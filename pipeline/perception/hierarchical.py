@@ -223,7 +223,7 @@ class HierarchicalNCCMatcher(TemplateMatcher):
                  centrings: tuple[str, ...] | None = None, scales: tuple[float, ...] = DEFAULT_SCALES,
                  min_template_side: int = 32, verification: Verification | None | str = "parts",
                  parts: str = "whole", look_alikes: LookAlikes | None = None, cascade: float | None = None,
-                 device: str | torch.device = "cpu", download: bool = False, name: str | None = None):
+                 device: str | torch.device = "cpu", download: bool = False):
         """backbone: a key of HIERARCHIES (its taps, weights, centrings) or a ready MultiTapExtractor;
         weights: fusion weight per tap (default: the hierarchy's, or equal); centrings: per tap,
         ``"window"`` (Eq. 1) or ``"image"`` (default: the hierarchy's, or all ``"window"``); scales:
