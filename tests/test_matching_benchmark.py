@@ -109,7 +109,7 @@ def test_bad_pair_folders_say_what_is_wrong(tmp_path, problem, words):
 
 def test_each_pair_s_prepared_template_is_freed_before_the_next_is_made(tmp_path):
     """KTM's smallest templates are enlarged 5x with their images, and their spectra took about 9 GB: two
-    pairs' prepared templates alive at once took the pair benchmark's peak from 12 to 16 GB (stop 38)."""
+    pairs' prepared templates alive at once took the pair benchmark's peak from 12 to 16 GB (KTM pairs 116-118)."""
     import gc
     import weakref
 
