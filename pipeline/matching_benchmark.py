@@ -10,7 +10,7 @@ Ground truth = the largest 8-connected component of the target's segmentation ma
 hit when the predicted point lies inside that component; the pixel error is measured to its
 centroid. Every method sees the same frames; time per match is one image at batch 1 with the
 template prepared beforehand and a first match already made (the paper excludes initialisation
-too; a servo loop matches every step against the same template, and hncc keeps the template's
+too; a servo loop matches every step against the same template, and the fused matcher keeps the template's
 FFTs per image size from its first match on).
 """
 
@@ -260,7 +260,7 @@ def summarise(result: dict, frames: Frames, zoom: np.ndarray | None = None) -> d
 
 NEAR_TIE = 0.1
 """A miss whose target's place scored within this below the match's place on the first grid is a near tie
-(``miss_causes``). On the realistic 500 frames hncc's misses split around it: margins' quartiles 0.006 /
+(``miss_causes``). On the realistic 500 frames the scale preset's misses split around it: margins' quartiles 0.006 /
 0.051 / 0.124 (docs/design.md, "The true target's score")."""
 MISS_CAUSES = ("target_off_grid", "verification_moved", "near_tie", "clear")
 """``miss_causes``' bins, in its docstring's order."""

@@ -37,7 +37,7 @@ nearest the last match (within that distance) is kept unless the jump registers 
 better, so two places that score alike cannot take turns (a look-alike that won every other step
 held IBVS in a two-step cycle on held-out episode 1,000,073; docs/design.md, "Relocalisation").
 With it on, ``obs["relocalised"]`` (num_envs,) bool marks the envs whose match this observation
-was replaced. With a cascade matcher (``*_cascade``), ``obs["escalated"]`` (num_envs,) bool marks the
+was replaced. With a cascade matcher (``robust_cascade``), ``obs["escalated"]`` (num_envs,) bool marks the
 envs whose match the cascade's first pass did not decide (``HierarchicalNCCMatcher.last_escalated``):
 the steps that paid for its second pass.
 

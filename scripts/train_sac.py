@@ -16,7 +16,7 @@ Writes to --out: checkpoint.pt (resume), agent.pt and agent_bc.pt (evaluate.py -
 config.json, train_episodes.csv, eval.csv, return_vs_episodes.png, alpha_loss_vs_episodes.png,
 success_vs_episodes.png, final_eval.json (with the failed held-out seeds), actions_final_eval.png (the
 first failed final-evaluation episode: its actions beside the IBVS law's) and that episode run again with
-its images, failed_final_eval_SEED.png and (hncc matchers) explained_final_eval_SEED.png. Last printed
+its images, failed_final_eval_SEED.png and (deep matchers) explained_final_eval_SEED.png. Last printed
 line: one JSON object.
 
 ``--resume`` must repeat the run's flags: other settings are refused (only --online-episodes and

@@ -159,7 +159,7 @@ with 4 look-alikes at weight 0.5 (0.3 and 0.75: 98.0 %; 8 at 0.5: 98.0 % at 1.6x
 
 
 CASCADE = 0.7
-"""The ``_cascade`` matchers' ambiguity (``HierarchicalNCCMatcher``'s ``cascade``). About 60 % of realistic
+"""The ``robust_cascade`` preset's ambiguity (``HierarchicalNCCMatcher``'s ``cascade``). About 60 % of realistic
 frames stand on the whole template's pass; against halves + look-alikes it lost 0, 1 and 2 frames of
 three sets of 300, 500 and 300 (97.7, 97.4, 97.3 %), where the verification's 0.8 lost 0, 6 and 6
 (docs/design.md, "Cascade")."""

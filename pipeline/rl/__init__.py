@@ -16,8 +16,8 @@ Intended call sequence (BC warm start + SAC; the training script owns the enviro
     from pipeline.rl.sac import SACAgent, SACConfig
 
     agent = SACAgent(SACConfig(seed=0))
-    demos = demo_buffer("datasets/servo_demos")    # executed actions: consistent (s, a, s')
-    agent.pretrain_actor(demo_buffer("datasets/servo_demos", actions="recorded"))  # BC on clean labels
+    demos = demo_buffer("datasets/default_demos")    # executed actions: consistent (s, a, s')
+    agent.pretrain_actor(demo_buffer("datasets/default_demos", actions="recorded"))  # BC on clean labels
     agent.pretrain_critic(demos)                   # TD on demo transitions, BC actor frozen
     online = ReplayBuffer(100_000, obs_dim=5, action_dim=2)
     sampler = MixedSampler(demos, online, demo_fraction=0.5)
