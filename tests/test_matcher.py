@@ -17,8 +17,8 @@ from pipeline.perception.backbones import (BACKBONES, FeatureExtractor, MultiTap
 from pipeline.perception.hierarchical import CASCADE, LOOK_ALIKES, PART_NAMES, PART_VERIFICATIONS, LookAlikes, Verification
 from pipeline.perception.ncc import FeatureMapNCC, TemplateSpectra, ncc_map, refined_peak, stacked_maps
 from pipeline.perception.threads import map_on_threads
-from pipeline.perception.weights import (MOBILENET_V2_FILE, MissingWeightsError, checkpoint_path, has_expected_hash,
-                                         seed_mobilenet_v2)
+from pipeline.perception.weights import (MOBILENET_V2_FILE, SHA256, CorruptWeightsError, MissingWeightsError,
+                                         checkpoint_path, has_expected_hash, seed_mobilenet_v2, sha256)
 
 
 def textured_scene(seed: int = 0, size: int = 256) -> np.ndarray:
@@ -763,6 +763,31 @@ def test_seeding_is_offline_and_idempotent(tmp_path, monkeypatch):
     start = time.perf_counter()
     assert seed_mobilenet_v2() == path
     assert time.perf_counter() - start < 2.0
+
+
+def test_the_real_weight_file_has_its_declared_full_sha256(cnn):
+    path = checkpoint_path(BACKBONES["mobilenet_v2"].weights)
+    assert sha256(path) == SHA256[MOBILENET_V2_FILE] and len(SHA256[MOBILENET_V2_FILE]) == 64
+
+
+@pytest.mark.parametrize("damage", ["flipped byte", "truncated"])
+def test_a_damaged_weight_file_is_refused_with_the_command_that_restores_it(tmp_path, monkeypatch, damage):
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    path = seed_mobilenet_v2()
+    data = bytearray(path.read_bytes())
+    if damage == "flipped byte":
+        data[len(data) // 2] ^= 0x01  # inside a tensor: torch.load alone would not notice
+    else:
+        del data[len(data) // 2:]
+    path.write_bytes(bytes(data))
+    for build in (lambda: make_matcher("paper"), lambda: make_matcher("scale")):
+        with pytest.raises(CorruptWeightsError) as error:
+            build()
+        message = str(error.value)
+        assert "\n" not in message and str(path) in message and "make setup" in message
+    assert path.read_bytes() == bytes(data)  # refused, not rewritten behind the caller's back
+    assert seed_mobilenet_v2() == path and sha256(path) == SHA256[MOBILENET_V2_FILE]  # the named fix works
+    assert make_matcher("paper").name == "paper"
 
 
 @pytest.mark.parametrize("kind", ["cnn", "hncc"])

@@ -31,7 +31,7 @@ from torchvision.models import MobileNet_V2_Weights, VGG16_Weights
 from torchvision.models.feature_extraction import create_feature_extractor
 
 from pipeline.perception.threads import map_on_threads
-from pipeline.perception.weights import require_checkpoint
+from pipeline.perception.weights import load_state_dict
 
 MIN_TEMPLATE_CELLS = 8
 
@@ -84,14 +84,16 @@ def choose_layer(geometries: list[LayerGeometry], template_side: int) -> LayerGe
 
 
 def imagenet_features(backbone: str, download: bool = False):
-    """(``features`` of torchvision's ImageNet ``backbone``, its weights enum); without ``download``
-    the weights must already be in torchvision's cache (``MissingWeightsError`` names the file)."""
+    """(``features`` of torchvision's ImageNet ``backbone``, its weights enum). The weights come from
+    torchvision's cache, verified by sha256 and loaded with ``weights_only=True``; without ``download``
+    the file must already be there (``MissingWeightsError`` names it, ``CorruptWeightsError`` names the
+    command that restores a damaged one)."""
     if backbone not in BACKBONES:
         raise ValueError(f"unknown backbone {backbone!r}; choose from {sorted(BACKBONES)}")
     weights = BACKBONES[backbone].weights
-    if not download:
-        require_checkpoint(weights)
-    return torchvision.models.get_model(backbone, weights=weights).features, weights
+    model = torchvision.models.get_model(backbone, weights=None)
+    model.load_state_dict(load_state_dict(weights, download))
+    return model.features.eval(), weights
 
 
 class FeatureExtractor(nn.Module):
