@@ -33,7 +33,7 @@ import torch  # noqa: E402
 import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from pipeline.data import DemoWriter, check_dataset, default_state_names  # noqa: E402
+from pipeline.data import DatasetLockedError, DemoWriter, check_dataset, default_state_names  # noqa: E402
 from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
 from pipeline.distributed import WorkerDied, with_ray_default  # noqa: E402
 from pipeline.perception.config import matcher_config  # noqa: E402
@@ -109,7 +109,7 @@ def main(argv=None) -> dict:
                             state_names=default_state_names(config.num_axes, config.history), resume=args.resume,
                             overwrite=args.overwrite, settings=config.data_settings(),
                             run_info=dict(args=json.loads(json.dumps(asdict(args), default=str))))
-    except (OSError, ValueError) as error:  # exists / not a directory / schema / settings / damaged
+    except (OSError, ValueError, DatasetLockedError) as error:  # exists, file, schema, settings, damaged, locked
         sys.exit(f"collect_demos: {error}")
     if writer.repair_report:
         print(f"collect_demos: {writer.repair_report}", file=sys.stderr)

@@ -21,6 +21,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
+from pipeline.data import DatasetNotIntactError, require_intact  # noqa: E402
 from pipeline.distributed import connect, ray_sweep, with_ray_default  # noqa: E402
 from pipeline.rl.train import TrainConfig, train  # noqa: E402
 from tasks import Variant  # noqa: E402
@@ -79,6 +80,11 @@ def main(argv=None) -> dict:
         sys.exit(f"sweep: {', '.join(map(str, taken))} already hold runs; choose another --out")
     if args.bc_warmstart and (args.demos is None or not (args.demos / "meta" / "info.json").is_file()):
         sys.exit(f"sweep: --demos {args.demos} is not a LeRobot dataset; record one with scripts/collect_demos.py")
+    if args.bc_warmstart:
+        try:
+            require_intact(args.demos)
+        except DatasetNotIntactError as error:
+            sys.exit(f"sweep: {error}")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "config.json").write_text(json.dumps(asdict(args), default=str, indent=2))
     results = {}

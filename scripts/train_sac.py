@@ -33,6 +33,7 @@ import _runtime_env  # noqa: F401,E402  (before torch)
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
+from pipeline.data import DatasetNotIntactError  # noqa: E402
 from pipeline.perception.config import matcher_config  # noqa: E402
 from pipeline.recipes import variant_in  # noqa: E402
 from pipeline.rl.demos import DemoSettingsError, recorded_settings  # noqa: E402
@@ -104,7 +105,7 @@ def parse_args(argv=None) -> TrainConfig:
 def main(argv=None) -> dict:
     try:
         result = train(parse_args(argv))
-    except (CheckpointError, ResumeMismatchError, DemoSettingsError) as error:
+    except (CheckpointError, ResumeMismatchError, DemoSettingsError, DatasetNotIntactError) as error:
         sys.exit(f"train_sac: {error}")
     print(json.dumps(result))
     return result

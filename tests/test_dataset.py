@@ -19,9 +19,9 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 import tasks
-from pipeline.data import (DEFAULT_TASK, IMAGE_KEY, DatasetDamagedError, DemoWriter, SchemaMismatchError,
-                           SettingsMismatchError, check_dataset, environment_state_from_obs, servo_features,
-                           wrist_image_from_obs)
+from pipeline.data import (DEFAULT_TASK, IMAGE_KEY, DatasetDamagedError, DatasetLockedError, DemoWriter,
+                           SchemaMismatchError, SettingsMismatchError, check_dataset, environment_state_from_obs,
+                           servo_features, wrist_image_from_obs)
 
 STEPS = 15
 
@@ -351,3 +351,74 @@ def test_repair_filters_a_legacy_file_that_mixes_kept_and_lost_episodes(episodes
     repaired = load(root)
     assert repaired.num_episodes == 2 and repaired.num_frames == 2 * STEPS
     np.testing.assert_allclose(repaired[2 * STEPS - 1]["action"].numpy(), episodes[1][-1]["action"], atol=1e-6)
+
+
+# ---------------------------------------------------------------- one writer per root; checked reads
+REPO = Path(__file__).resolve().parents[1]
+
+
+def file_digests(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_a_second_writer_on_a_held_root_is_refused_naming_the_first(written, episodes, tmp_path):
+    root = copy_of(written, tmp_path)
+    with DemoWriter(root, resume=True) as first:
+        for flags in (dict(resume=True), dict(overwrite=True)):
+            with pytest.raises(DatasetLockedError, match=rf"pid {os.getpid()}, started .*nothing was changed"):
+                DemoWriter(root, **flags)
+        for frame in episodes[0]:
+            first.add_frame(**frame)
+        first.end_episode()  # the first writer is unaffected by the refusals
+    with DemoWriter(root, resume=True) as second:  # close() released the root
+        assert second.num_episodes == 3
+    assert check_dataset(root).ok and load(root).num_episodes == 3
+
+
+def test_a_second_collector_on_a_held_root_exits_at_once_and_the_first_s_dataset_is_unchanged(written, tmp_path):
+    root = copy_of(written, tmp_path)
+    before = file_digests(root)
+    with DemoWriter(root, resume=True):
+        process = subprocess.run([sys.executable, str(REPO / "scripts" / "collect_demos.py"), "--root", str(root),
+                                  "--resume", "--episodes", "2"], cwd=REPO, capture_output=True, text=True,
+                                 timeout=300)
+        assert file_digests(root) == before
+    assert process.returncode == 1, process.stderr[-2000:]
+    lines = process.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in process.stderr, process.stderr[-2000:]
+    assert f"{root} is being written by another process (pid {os.getpid()}, started " in lines[0]
+    assert file_digests(root) == before and check_dataset(root).ok and load(root).num_episodes == 2
+
+
+def truncate_a_data_file(root: Path) -> None:
+    data = root / "data/chunk-000/file-001.parquet"
+    data.write_bytes(data.read_bytes()[:-200])
+
+
+def test_training_on_damaged_demos_exits_with_one_line_naming_the_repair(written, tmp_path):
+    sys.path.insert(0, str(REPO / "scripts"))
+    import train_sac
+
+    root = copy_of(written, tmp_path)
+    truncate_a_data_file(root)
+    before, out = file_digests(root), tmp_path / "run"
+    with pytest.raises(SystemExit) as refused:
+        train_sac.main(["--bc-warmstart", "--demos", str(root), "--out", str(out)])
+    message = str(refused.value.code)
+    assert message.startswith(f"train_sac: {root} is damaged (episode 1: its data file data/chunk-000/file-001")
+    assert "\n" not in message and message.endswith(f"python scripts/repair_dataset.py {root}")
+    assert file_digests(root) == before and not out.exists()
+
+
+def test_the_named_repair_command_repairs_the_dataset(written, tmp_path):
+    sys.path.insert(0, str(REPO / "scripts"))
+    import repair_dataset
+
+    root = copy_of(written, tmp_path)
+    truncate_a_data_file(root)
+    before = file_digests(root)
+    assert repair_dataset.main([str(root), "--check"]) == 1 and file_digests(root) == before
+    assert repair_dataset.main([str(root)]) == 0
+    assert check_dataset(root).ok and load(root).num_episodes == 1
+    assert repair_dataset.main([str(root)]) == 0  # consistent: nothing to do

@@ -38,8 +38,16 @@ RUNS_LOG = "collect_runs.json"
 """The collection run log kept next to the data (``DemoWriter``): one entry per run."""
 
 
+REPAIR_COMMAND = "python scripts/repair_dataset.py {root}"
+"""The command line that repairs the dataset at ``root`` (``repair_dataset``, under its lock)."""
+
+
 class DatasetDamagedError(ValueError):
     """The dataset is inconsistent and cannot be repaired automatically."""
+
+
+class DatasetNotIntactError(ValueError):
+    """A dataset about to be read is inconsistent with its own metadata (``require_intact``)."""
 
 
 @dataclass
@@ -65,6 +73,23 @@ class DatasetCheck:
             return f"{self.root}: consistent, {self.complete_episodes} episodes, {self.complete_frames} frames"
         lines = ([self.fatal] if self.fatal else []) + self.problems
         return "\n  ".join([f"{self.root}:"] + lines)
+
+
+def require_intact(root: str | Path) -> DatasetCheck:
+    """``check_dataset(root)`` if the dataset is consistent; else ``DatasetNotIntactError`` in one
+    line: the first problem, their count and the command that repairs it (or, where nothing can be
+    kept, that it must be recorded again)."""
+    check = check_dataset(root)
+    if check.ok:
+        return check
+    if check.fatal:
+        fix = f"it cannot be repaired: {check.fatal}"
+    else:
+        fix = (f"repair it to its {check.complete_episodes} complete episodes with: "
+               + REPAIR_COMMAND.format(root=root))
+    count = len(check.problems) + bool(check.fatal)
+    raise DatasetNotIntactError(f"{root} is damaged ({(check.fatal or check.problems[0]).rstrip('.')}; "
+                                f"{count} problem{'s' * (count > 1)} in all); {fix}")
 
 
 def _read(path: Path, columns: list[str] | None = None) -> pa.Table | None:

@@ -29,6 +29,9 @@ error):
 - ``root`` is a file: ``NotADirectoryError``.
 - ``root`` absent: a new dataset is created (also with ``resume``).
 - ``root`` present and neither flag: ``FileExistsError`` naming both flags.
+- another process holds the root (``lock.DatasetLock``, taken after the checks above, before
+  anything else, and held until ``close()``): ``DatasetLockedError`` naming it (pid, start time,
+  command line).
 - ``overwrite``: the existing dataset is replaced by the new one at its first commit. Only a
   LeRobot dataset (``meta/info.json``) or an empty directory is ever replaced.
 - ``resume``: new episodes are appended. Before anything is opened: the schema (fps and every
@@ -44,7 +47,7 @@ first episode index and the seeds of the episodes actually committed (updated wi
 commit, so it always agrees with the data).
 
 **Closing**: ``close()`` (idempotent; ``__exit__`` calls it on every exit path, including
-``KeyboardInterrupt``) drops the unfinished episode and the staging directory. A Ctrl-C that
+``KeyboardInterrupt``) drops the unfinished episode and the staging directory, then the lock. A Ctrl-C that
 arrives while ``end_episode`` is saving is held back until the episode is committed.
 """
 
@@ -63,6 +66,7 @@ from lerobot.datasets.io_utils import load_stats
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.data.schema import DEFAULT_TASK, FPS, IMAGE_KEY, ROBOT_TYPE, servo_features
+from pipeline.data.lock import DatasetLock
 from pipeline.data.staging import check_exchange_supported, clone_tree, exchange, fsync_tree, sync_tree
 from pipeline.data.validate import INFO_PATH, RUNS_LOG, DatasetDamagedError, check_dataset, repair_dataset
 
@@ -176,7 +180,13 @@ class DemoWriter:
         self._previous_runs: list[dict] = []
         self._run = dict(run_info or {}, settings=self.settings, started=time.strftime("%Y-%m-%dT%H:%M:%S"),
                          first_episode=None, seeds=[])
-        self.dataset = self._open(resume, overwrite, create_kwargs)
+        self._lock: DatasetLock | None = None
+        try:
+            self.dataset = self._open(resume, overwrite, create_kwargs)
+        except BaseException:
+            if self._lock is not None:
+                self._lock.release()
+            raise
         self.episodes_written = 0
         """Episodes committed by this writer (the dataset may hold more when resumed)."""
 
@@ -196,7 +206,7 @@ class DemoWriter:
             if not is_dataset and any(self.root.iterdir()):
                 raise FileExistsError(f"{self.root} exists and is not a LeRobot dataset (no {INFO_PATH}); "
                                       "refusing to resume into or delete it. Choose another root.")
-        self.root.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = DatasetLock(self.root)  # creates the parent directory
         check_exchange_supported(self.root.parent)
         if self.root.exists() and resume and info_path.is_file():
             return self._resume(create_kwargs)
@@ -370,7 +380,10 @@ class DemoWriter:
                     self.dataset.finalize()
                 except Exception as error:  # noqa: BLE001 - e.g. a full disk: only the staging copy is affected
                     logger.warning("finalizing the staging copy failed (%s); the committed dataset is intact", error)
-                self._discard_staging()
+                try:
+                    self._discard_staging()
+                finally:
+                    self._lock.release()
 
     def __enter__(self) -> "DemoWriter":
         return self

@@ -24,7 +24,7 @@ from typing import Literal
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from pipeline.data.validate import RUNS_LOG
+from pipeline.data.validate import RUNS_LOG, require_intact
 from pipeline.servo_state import step_state_size
 from pipeline.rl.buffer import ReplayBuffer
 
@@ -97,12 +97,16 @@ def check_demo_settings(root: str | Path, **expected) -> None:
 
 
 def demo_buffer(root: str | Path, repo_id: str | None = None, capacity: int | None = None,
-                actions: Actions = "executed", history: int | None = None) -> ReplayBuffer:
+                actions: Actions = "executed", history: int | None = None, check: bool = True) -> ReplayBuffer:
     """A demo ``ReplayBuffer`` (``is_demo=True``) with every usable transition of the dataset at ``root``.
 
     ``history``: keep only the last history + 1 per-step states of a state recorded with a longer
-    history (the same episodes as a recording with that history; None: the state as recorded)."""
+    history (the same episodes as a recording with that history; None: the state as recorded).
+    ``check``: first check the dataset as ``--resume`` does (``validate.require_intact``:
+    ``DatasetNotIntactError`` naming the repair command); False where the caller just did."""
     root = Path(root)
+    if check:
+        require_intact(root)
     dataset = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
     table = dataset.hf_dataset
     columns = [c for c in (*COLUMNS, "next.truncated") if c in table.column_names]

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from pipeline.data.validate import require_intact
 from pipeline.evaluation import (EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_policy, evaluate, replay_recorded,
                                  save_action_picture, save_failure_pictures)
 from pipeline.perception.config import MatcherPreset, matcher_config
@@ -269,7 +270,8 @@ def train(cfg: TrainConfig) -> dict:
     checkpoint = cfg.out / CHECKPOINT
     state = load_checkpoint(checkpoint) if checkpoint.exists() else None
     changes = _resume_changes(cfg, state) if state is not None else {}  # a resume lists every changed setting
-    if cfg.bc_warmstart:  # refuse demos of other settings before anything is built or written
+    if cfg.bc_warmstart:  # refuse damaged demos, or demos of other settings, before anything is built or written
+        require_intact(cfg.demos)
         check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history,
                             matcher=matcher_config(cfg.matcher).to_record(),
                             **scale_settings(variant_action_dim(cfg.variant), cfg.relocalise))
@@ -304,10 +306,10 @@ def train(cfg: TrainConfig) -> dict:
     sampler = online
     if cfg.bc_warmstart:
         # executed actions: consistent (s, a, s') for the critic; BC learns the clean expert labels
-        demos = demo_buffer(cfg.demos, history=cfg.history)
+        demos = demo_buffer(cfg.demos, history=cfg.history, check=False)
         if not logs["warmstart"]:
             t0 = time.perf_counter()
-            bc_loss = agent.pretrain_actor(demo_buffer(cfg.demos, actions="recorded", history=cfg.history))
+            bc_loss = agent.pretrain_actor(demo_buffer(cfg.demos, actions="recorded", history=cfg.history, check=False))
             if sac_cfg.prior_weight > 0:
                 agent.keep_prior()
             critic_loss = agent.pretrain_critic(demos)
