@@ -1,4 +1,4 @@
-"""Episodes and training runs on a Ray cluster (optional: ``pip install -e '.[ray]'``).
+"""Episodes and training runs on a Ray cluster (optional: ``make test-ray`` installs Ray from its lock).
 
 Nothing here is imported unless a script is given ``--ray``; Ray itself is imported inside the
 functions. The design (docs/design.md, "Ray"):

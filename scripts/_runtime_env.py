@@ -1,4 +1,5 @@
-"""Process settings every entry point needs before torch is imported (import this module first).
+"""Process settings every entry point needs before torch is imported (import this module first),
+and ``one_line`` for the one-line message a refused command exits with.
 
 - ``OMP_WAIT_POLICY=PASSIVE``: on a shared 2-core machine OpenMP's default spin-waiting made
   2-thread matches and SAC updates 20-100x slower whenever another process used a core.
@@ -26,6 +27,13 @@ VERBOSE = "--verbose" in sys.argv[1:]
 THIRD_PARTY_LOGGERS = ("lerobot", "mani_skill ", "datasets", "huggingface_hub", "torchcodec", "libav", "sapien")
 """Raised to ERROR. ManiSkill's logger really is named ``"mani_skill "`` (trailing space) and
 resets its own level on import, so it also gets a filter, which survives that."""
+
+
+def one_line(error: BaseException | str) -> str:
+    """The message of ``error`` on one line, for a script's exit: its lines joined, each ended by
+    '; ' unless it already ends in ':', ';' or '.'."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return " ".join(line if line[-1] in ":;." or i == len(lines) - 1 else line + ";" for i, line in enumerate(lines))
 
 
 def _errors_only(record: logging.LogRecord) -> bool:

@@ -56,7 +56,7 @@ class CollectArgs:
     """Parallel simulator processes (each with its own matcher), or Ray workers with --ray."""
     ray: str | None = None
     """Run the episodes on Ray: ``--ray`` alone starts a local instance, ``--ray auto`` or
-    ``--ray HOST:PORT`` joins a cluster (``pip install -e '.[ray]'``)."""
+    ``--ray HOST:PORT`` joins a cluster (the ``ray`` extra: ``requirements/lock-ray.txt``)."""
     resume: bool = False
     """Append to an existing dataset of the same schema."""
     overwrite: bool = False
@@ -110,7 +110,7 @@ def main(argv=None) -> dict:
                             overwrite=args.overwrite, settings=config.data_settings(),
                             run_info=dict(args=json.loads(json.dumps(asdict(args), default=str))))
     except (OSError, ValueError, DatasetLockedError) as error:  # exists, file, schema, settings, damaged, locked
-        sys.exit(f"collect_demos: {error}")
+        sys.exit(f"collect_demos: {_runtime_env.one_line(error)}")
     if writer.repair_report:
         print(f"collect_demos: {writer.repair_report}", file=sys.stderr)
     episodes, frames_written, start, interrupted, error = [], 0, time.perf_counter(), False, None

@@ -57,6 +57,7 @@ from pipeline.perception import TemplateMatcher, make_matcher  # noqa: E402
 from pipeline.perception.config import MatcherPreset, matcher_config  # noqa: E402
 from pipeline.perception.goal_registration import GoalRegistration  # noqa: E402
 from pipeline.recipes import RECIPES, variant_in  # noqa: E402
+from pipeline.rl.sac import SACAgent  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
 from pipeline.servo_state import (DEFAULT_SCALE_SOURCE, SCALE_ACTION_DIM, SCALE_SOURCES, goal_contexts,  # noqa: E402
                                   relocalise_problem, scale_matcher_problem)
@@ -140,6 +141,17 @@ def checkpoint_mismatch(path: Path, args: EvalArgs) -> str | None:
             + ": pass " + " ".join(f"--{k} {v}" for k, v in differing.items()))
 
 
+def checkpoint_problem(path: Path) -> str | None:
+    """Why ``path`` is no state agent evaluate.py can load (truncated, not a checkpoint, a pixel agent), or None."""
+    try:
+        SACAgent.load(path)
+    except Exception as error:  # noqa: BLE001 - a truncated zip, a foreign pickle, a pixel agent, ...
+        reason = " ".join(str(error).split())[:200]
+        return (f"--checkpoint {path} cannot be loaded as a state agent ({type(error).__name__}: {reason}); "
+                "pass a train_sac.py agent.pt, agent_bc.pt or checkpoint.pt")
+    return None
+
+
 def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     """The arguments, the checkpoints by label and the controllers to run."""
     argv = with_ray_default(sys.argv[1:] if argv is None else argv)
@@ -152,6 +164,8 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
             sys.exit(f"evaluate: --checkpoint {path} is not a file (train one with scripts/train_sac.py)")
         if (mismatch := checkpoint_mismatch(path, args)) is not None:
             sys.exit(f"evaluate: {mismatch}")
+        if (unreadable := checkpoint_problem(path)) is not None:
+            sys.exit(f"evaluate: {unreadable}")
         checkpoints[label or path.parent.name] = path
     controllers = list(args.controllers or (["checkpoint"] if checkpoints else []) + ["expert", "ibvs", "random"])
     if "checkpoint" in controllers and not checkpoints:

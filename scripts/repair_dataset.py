@@ -43,7 +43,7 @@ def main(argv=None) -> int:
         with DatasetLock(args.root):
             print(repair_dataset(args.root, check_dataset(args.root)))  # checked again under the lock
     except (DatasetDamagedError, DatasetLockedError) as error:
-        sys.exit("repair_dataset: " + " ".join(str(error).split()))
+        sys.exit(f"repair_dataset: {_runtime_env.one_line(error)}")
     return 0
 
 

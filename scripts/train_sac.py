@@ -106,7 +106,7 @@ def main(argv=None) -> dict:
     try:
         result = train(parse_args(argv))
     except (CheckpointError, ResumeMismatchError, DemoSettingsError, DatasetNotIntactError) as error:
-        sys.exit(f"train_sac: {error}")
+        sys.exit(f"train_sac: {_runtime_env.one_line(error)}")
     print(json.dumps(result))
     return result
 

@@ -92,7 +92,7 @@ def test_resume_appends_with_the_next_seeds(tmp_path):
     before = tree_digest(root)
     for flags, setting in ((["--matcher", "pixel_ncc"], "matcher"), (["--num-distractors", "0"], "num_distractors"),
                            (["--noise", "0"], "noise")):  # the recipe's noise is 0.3
-        with pytest.raises(SystemExit, match=f"other settings:\n  {setting}: dataset"):
+        with pytest.raises(SystemExit, match=f"other settings: {setting}: dataset"):
             collect_demos.main(["--episodes", "1", "--root", str(root), "--resume", *flags])
     with pytest.raises(SystemExit, match="already holds episodes of seeds 10..11"):
         collect_demos.main(["--episodes", "2", "--root", str(root), "--seed", "8", "--resume"])

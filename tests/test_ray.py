@@ -1,6 +1,6 @@
 """Collection and evaluation on a local Ray instance give what a local run gives; a worker that
 dies keeps the finished episodes valid and ``--resume`` fills in the rest. Skipped without the
-``ray`` extra (``pip install -e '.[ray]'``)."""
+``ray`` extra (``make test-ray`` installs it from ``requirements/lock-ray.txt``)."""
 
 import json
 import sys

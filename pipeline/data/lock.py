@@ -1,9 +1,10 @@
 """An exclusive lock on a dataset root while one process writes or repairs it.
 
 The lock is ``fcntl.flock`` on ``<parent>/.<name>.lock``, beside the root (not inside it: a commit
-swaps the root with its staging directory). The kernel drops it when the holder exits, however it
-exits (SIGKILL included), so a lock file left behind never blocks anyone. While held, the file
-holds the holder's pid, start time and command line, which a refused second writer names.
+swaps the root with its staging directory). While held, the file holds the holder's pid, start time
+and command line, which a refused second writer names; ``release()`` removes it. The kernel drops
+the lock when the holder exits, however it exits (SIGKILL included), so a file left behind by a
+killed holder never blocks anyone.
 """
 
 import fcntl
@@ -32,26 +33,30 @@ class DatasetLock:
         self.root = Path(root)
         self.path = lock_path(self.root)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = _holder(self._fd)
-            os.close(self._fd)
-            self._fd = None
-            raise DatasetLockedError(
-                f"{self.root} is being written by another process ({holder}); nothing was changed. Wait for it "
-                "to finish, or write to another root.") from None
+        while True:
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _holder(self._fd)
+                os.close(self._fd)
+                self._fd = None
+                raise DatasetLockedError(
+                    f"{self.root} is being written by another process ({holder}); nothing was changed. Wait for "
+                    "it to finish, or write to another root.") from None
+            if _is_linked(self._fd, self.path):
+                break
+            os.close(self._fd)  # its holder removed the file between our open and our lock: lock the new one
         os.ftruncate(self._fd, 0)
         os.write(self._fd, json.dumps(dict(pid=os.getpid(), started=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                                            command=" ".join(sys.argv))).encode())
         os.fsync(self._fd)
 
     def release(self) -> None:
-        """Empty the lock file and drop the lock (idempotent)."""
+        """Remove the lock file and drop the lock (idempotent)."""
         if self._fd is None:
             return
-        os.ftruncate(self._fd, 0)
+        self.path.unlink(missing_ok=True)
         fcntl.flock(self._fd, fcntl.LOCK_UN)
         os.close(self._fd)
         self._fd = None
@@ -61,6 +66,14 @@ class DatasetLock:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.release()
+
+
+def _is_linked(fd: int, path: Path) -> bool:
+    """True if the open file ``fd`` is the file at ``path`` (not one removed since it was opened)."""
+    try:
+        return os.fstat(fd).st_ino == os.stat(path).st_ino
+    except FileNotFoundError:
+        return False
 
 
 def _holder(fd: int) -> str:
