@@ -36,7 +36,9 @@ from tqdm import tqdm  # noqa: E402
 from pipeline.data import DatasetLockedError, DemoWriter, check_dataset, default_state_names  # noqa: E402
 from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
 from pipeline.distributed import WorkerDied, with_ray_default  # noqa: E402
+from pipeline.perception import check_weights  # noqa: E402
 from pipeline.perception.config import matcher_config  # noqa: E402
+from pipeline.perception.weights import MissingWeightsError  # noqa: E402
 from pipeline.recipes import RECIPES, demos_root, variant_in  # noqa: E402
 from pipeline.servo_state import DEFAULT_SCALE_SOURCE, relocalise_problem, scale_matcher_problem  # noqa: E402
 from tasks.visual_servo import UNCALIBRATED_VARIANTS  # noqa: E402
@@ -93,6 +95,10 @@ def parse_args(argv=None) -> CollectArgs:
     ) if failed]
     if problems:
         sys.exit("collect_demos: " + "; ".join(problems))
+    try:
+        check_weights(args.data.matcher)
+    except MissingWeightsError as error:
+        sys.exit(f"collect_demos: {error}")
     if uncalibrated and args.data.probe_steps < 1:
         print(f"collect_demos: warning: --probe-steps 0 on --variant {args.data.variant}: the history shows no image "
               "motion before the first servo step; the recipe's 2 probe steps gave BC 100 % (docs/design.md, "

@@ -53,9 +53,10 @@ from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_t
                                  make_controller, markdown_table, replay_recorded, save_action_picture,
                                  save_episode_strip, save_failure_pictures)
 from pipeline.distributed import connect, with_ray_default  # noqa: E402
-from pipeline.perception import TemplateMatcher, make_matcher  # noqa: E402
+from pipeline.perception import TemplateMatcher, check_weights, make_matcher  # noqa: E402
 from pipeline.perception.config import MatcherPreset, matcher_config  # noqa: E402
 from pipeline.perception.goal_registration import GoalRegistration  # noqa: E402
+from pipeline.perception.weights import MissingWeightsError  # noqa: E402
 from pipeline.recipes import RECIPES, variant_in  # noqa: E402
 from pipeline.rl.sac import SACAgent  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
@@ -184,6 +185,10 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     matcher = scale_matcher_problem(variant_action_dim(args.variant), config.name, config.estimates_scale)
     if matcher:
         sys.exit(f"evaluate: --variant {args.variant} --matcher {args.matcher}: {matcher}")
+    try:
+        check_weights(args.matcher)
+    except MissingWeightsError as error:
+        sys.exit(f"evaluate: {error}")
     labels = (list(checkpoints) if "checkpoint" in controllers else [])
     labels += [f"{label}+trim" for label in labels] if args.trim else []
     labels += [c for c in controllers if c != "checkpoint"]

@@ -34,7 +34,9 @@ import torch  # noqa: E402
 import tyro  # noqa: E402
 
 from pipeline.data import DatasetNotIntactError  # noqa: E402
+from pipeline.perception import check_weights  # noqa: E402
 from pipeline.perception.config import matcher_config  # noqa: E402
+from pipeline.perception.weights import MissingWeightsError  # noqa: E402
 from pipeline.recipes import variant_in  # noqa: E402
 from pipeline.rl.demos import DemoSettingsError, recorded_settings  # noqa: E402
 from pipeline.rl.train import (CHECKPOINT, CheckpointError, ResumeMismatchError, TrainConfig,  # noqa: E402
@@ -89,6 +91,11 @@ def parse_args(argv=None) -> TrainConfig:
     ) if failed]
     if problems:
         sys.exit("train_sac: " + "; ".join(problems))
+    try:
+        if args.agent == "state":  # the pixel agent runs no matcher
+            check_weights(args.matcher)
+    except MissingWeightsError as error:
+        sys.exit(f"train_sac: {error}")
     recorded = recorded_settings(args.demos) if args.bc_warmstart else None
     if recorded is not None and args.variant == "default" and recorded.get("noise") == 0:
         print(f"train_sac: warning: {args.demos} holds clean demos (--noise 0): fine-tuning from 100 of them ended at "

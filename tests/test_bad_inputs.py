@@ -150,6 +150,25 @@ def test_a_value_outside_a_flag_s_choices_is_refused_by_the_parser(workspace, ca
     assert tree_digest(workspace) == before
 
 
+@pytest.mark.parametrize("script, arguments", [("collect_demos", "--root {ws}/new"),
+                                               ("train_sac", "--out {ws}/run"), ("evaluate", "--out {ws}/eval")])
+def test_damaged_weights_are_refused_before_anything_is_written(workspace, tmp_path, monkeypatch, script, arguments):
+    from pipeline.perception.weights import seed_mobilenet_v2
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    weights = seed_mobilenet_v2()
+    data = bytearray(weights.read_bytes())
+    data[len(data) // 3] ^= 0x40
+    weights.write_bytes(bytes(data))
+    before = tree_digest(workspace)
+    with pytest.raises(SystemExit) as refused:
+        SCRIPTS[script]([word.format(ws=workspace) for word in arguments.split()])
+    message = refused.value.code
+    assert message.startswith(f"{script}: {weights} (") and "\n" not in message
+    assert message.endswith("restore it: make setup (or: python -m pipeline.perception.weights)")
+    assert tree_digest(workspace) == before and weights.read_bytes() == bytes(data)
+
+
 def test_a_damaged_checkpoint_as_a_command_gives_exactly_one_line_on_stderr(workspace):
     before = tree_digest(workspace)
     process = subprocess.run([sys.executable, str(REPO / "scripts/evaluate.py"), "--checkpoint",

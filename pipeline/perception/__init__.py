@@ -10,11 +10,12 @@ batched ``match_batch(images, templates) -> (B, 3)`` tensor; see ``base`` for th
 import torch
 
 from pipeline.perception.base import TemplateMatcher
-from pipeline.perception.backbones import MultiTapExtractor
+from pipeline.perception.backbones import BACKBONES, MultiTapExtractor
 from pipeline.perception.classical import KeypointMatcher, PixelNCCMatcher
 from pipeline.perception.config import PRESET_NAMES, PRESETS, MatcherConfig, MatcherPreset, matcher_config
 from pipeline.perception.deep_ncc import DeepNCCMatcher
 from pipeline.perception.hierarchical import HierarchicalNCCMatcher
+from pipeline.perception.weights import require_checkpoint
 
 DEFAULT_MATCHER = "paper"
 
@@ -42,3 +43,11 @@ def make_matcher(matcher: MatcherConfig | str = DEFAULT_MATCHER, device: str | t
 
 __all__ = ["DEFAULT_MATCHER", "PRESETS", "PRESET_NAMES", "DeepNCCMatcher", "HierarchicalNCCMatcher", "KeypointMatcher",
            "MatcherConfig", "MatcherPreset", "PixelNCCMatcher", "TemplateMatcher", "make_matcher", "matcher_config"]
+
+
+def check_weights(matcher: MatcherConfig | str = DEFAULT_MATCHER) -> None:
+    """Raise ``weights.MissingWeightsError`` (or its ``CorruptWeightsError``) at once if the CNN
+    weights ``matcher`` needs are absent or damaged; builds nothing (a command checks before it writes)."""
+    config = matcher_config(matcher)
+    if config.method not in ("sift", "orb", "pixel_ncc"):
+        require_checkpoint(BACKBONES[config.backbone].weights)
