@@ -186,7 +186,7 @@ def test_evaluate_refuses_a_checkpoint_whose_run_used_another_state_naming_the_f
     run = tmp_path / "realistic_warm_seed0"
     run.mkdir()
     agent = run / "agent.pt"
-    agent.write_bytes(b"")  # parse_args reads the run's config.json only
+    SACAgent(SACConfig(hidden_dim=8)).save(agent)  # parse_args reads the run's config.json and loads the agent
     trained = dict(dataclasses.asdict(TrainConfig.for_variant("realistic", out=run)), matcher_config={})
     (run / "config.json").write_text(json.dumps(trained, default=str))
     out = ["--controllers", "checkpoint", "--out", str(tmp_path / "eval")]
