@@ -776,7 +776,7 @@ def test_a_damaged_weight_file_is_refused_with_the_command_that_restores_it(tmp_
     path = seed_mobilenet_v2()
     data = bytearray(path.read_bytes())
     if damage == "flipped byte":
-        data[len(data) // 2] ^= 0x01  # inside a tensor: torch.load alone would not notice
+        data[len(data) // 2] ^= 0x01
     else:
         del data[len(data) // 2:]
     path.write_bytes(bytes(data))
