@@ -75,3 +75,9 @@ def test_the_environment_is_the_locked_one():
     differing = {name: (version, installed.get(name)) for name, (version, _) in pins.items()
                  if installed.get(name) != version}
     assert not differing, f"installed packages differ from the lock (locked, installed): {differing}; run `make setup`"
+
+
+def test_the_lock_holds_the_build_backend_the_editable_install_uses():
+    """setup.sh builds the project with --no-build-isolation, from the lock's setuptools."""
+    backend = Requirement(tomllib.loads((REPO / "pyproject.toml").read_text())["build-system"]["requires"][0])
+    assert backend.specifier.contains(locked("lock.txt")[canonicalize_name(backend.name)][0])
