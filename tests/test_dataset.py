@@ -400,7 +400,10 @@ def test_training_on_damaged_demos_exits_with_one_line_naming_the_repair(written
     sys.path.insert(0, str(REPO / "scripts"))
     import train_sac
 
+    from pipeline.data.collect import CollectConfig
+
     root = copy_of(written, tmp_path)
+    (root / "collect_runs.json").write_text(json.dumps([dict(settings=CollectConfig().data_settings())]))
     truncate_a_data_file(root)
     before, out = file_digests(root), tmp_path / "run"
     with pytest.raises(SystemExit) as refused:

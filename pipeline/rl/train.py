@@ -270,11 +270,11 @@ def train(cfg: TrainConfig) -> dict:
     checkpoint = cfg.out / CHECKPOINT
     state = load_checkpoint(checkpoint) if checkpoint.exists() else None
     changes = _resume_changes(cfg, state) if state is not None else {}  # a resume lists every changed setting
-    if cfg.bc_warmstart:  # refuse damaged demos, or demos of other settings, before anything is built or written
-        require_intact(cfg.demos)
+    if cfg.bc_warmstart:  # refuse demos of other settings, or damaged ones, before anything is built or written
         check_demo_settings(cfg.demos, variant=cfg.variant, history=cfg.history,
                             matcher=matcher_config(cfg.matcher).to_record(),
                             **scale_settings(variant_action_dim(cfg.variant), cfg.relocalise))
+        require_intact(cfg.demos)
     cfg.out.mkdir(parents=True, exist_ok=True)
     horizon = {} if cfg.max_episode_steps is None else {"max_episode_steps": cfg.max_episode_steps}
     pixels = cfg.agent == "pixels"
