@@ -33,10 +33,12 @@ import torch  # noqa: E402
 import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from pipeline.data import DemoWriter, check_dataset, default_state_names  # noqa: E402
+from pipeline.data import DatasetLockedError, DemoWriter, check_dataset, default_state_names  # noqa: E402
 from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
 from pipeline.distributed import WorkerDied, with_ray_default  # noqa: E402
+from pipeline.perception import check_weights  # noqa: E402
 from pipeline.perception.config import matcher_config  # noqa: E402
+from pipeline.perception.weights import MissingWeightsError  # noqa: E402
 from pipeline.recipes import RECIPES, demos_root, variant_in  # noqa: E402
 from pipeline.servo_state import DEFAULT_SCALE_SOURCE, relocalise_problem, scale_matcher_problem  # noqa: E402
 from tasks.visual_servo import UNCALIBRATED_VARIANTS  # noqa: E402
@@ -56,7 +58,7 @@ class CollectArgs:
     """Parallel simulator processes (each with its own matcher), or Ray workers with --ray."""
     ray: str | None = None
     """Run the episodes on Ray: ``--ray`` alone starts a local instance, ``--ray auto`` or
-    ``--ray HOST:PORT`` joins a cluster (``pip install -e '.[ray]'``)."""
+    ``--ray HOST:PORT`` joins a cluster (the ``ray`` extra: ``requirements/lock-ray.txt``)."""
     resume: bool = False
     """Append to an existing dataset of the same schema."""
     overwrite: bool = False
@@ -93,6 +95,10 @@ def parse_args(argv=None) -> CollectArgs:
     ) if failed]
     if problems:
         sys.exit("collect_demos: " + "; ".join(problems))
+    try:
+        check_weights(args.data.matcher)
+    except MissingWeightsError as error:
+        sys.exit(f"collect_demos: {error}")
     if uncalibrated and args.data.probe_steps < 1:
         print(f"collect_demos: warning: --probe-steps 0 on --variant {args.data.variant}: the history shows no image "
               "motion before the first servo step; the recipe's 2 probe steps gave BC 100 % (docs/design.md, "
@@ -109,8 +115,8 @@ def main(argv=None) -> dict:
                             state_names=default_state_names(config.num_axes, config.history), resume=args.resume,
                             overwrite=args.overwrite, settings=config.data_settings(),
                             run_info=dict(args=json.loads(json.dumps(asdict(args), default=str))))
-    except (OSError, ValueError) as error:  # exists / not a directory / schema / settings / damaged
-        sys.exit(f"collect_demos: {error}")
+    except (OSError, ValueError, DatasetLockedError) as error:  # exists, file, schema, settings, damaged, locked
+        sys.exit(f"collect_demos: {_runtime_env.one_line(error)}")
     if writer.repair_report:
         print(f"collect_demos: {writer.repair_report}", file=sys.stderr)
     episodes, frames_written, start, interrupted, error = [], 0, time.perf_counter(), False, None
