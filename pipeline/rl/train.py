@@ -44,7 +44,7 @@ from pipeline.evaluation import (EVAL_SEED_OFFSET, TRAIN_SEED_OFFSET, agent_poli
 from pipeline.perception.config import MatcherPreset, matcher_config
 from pipeline.servo_state import scale_settings, state_layout
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
-from pipeline.rl.demos import DemoSettingsError, check_demo_settings, demo_buffer
+from pipeline.rl.demos import check_demo_settings, demo_buffer
 from pipeline.rl.drq import PixelConfig, PixelSACAgent
 from pipeline.rl.sac import SACAgent, SACConfig
 from pipeline.rollout import Episode, Step, run_episodes

@@ -11,7 +11,6 @@ N the online env steps, wall-clock seconds and env steps/s, plus the N > 1 / N =
 
 import json
 import shutil
-import sys
 import tempfile
 import time
 from dataclasses import dataclass

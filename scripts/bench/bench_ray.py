@@ -12,7 +12,6 @@ line: JSON.
 
 import json
 import shutil
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
