@@ -34,7 +34,7 @@ import os
 
 # Idle OpenMP threads sleep instead of spinning: on a machine shared with the renderer or other
 # jobs, spinning threads steal the cores they wait for (2-thread matches measured 6x slower).
-import _runtime_env  # noqa: F401,E402  (before torch)
+import _runtime_env  # noqa: E402  (before torch)
 
 import json  # noqa: E402
 import platform  # noqa: E402
@@ -47,7 +47,6 @@ from typing import Literal  # noqa: E402
 
 import cv2  # noqa: E402
 import torch  # noqa: E402
-import tyro  # noqa: E402
 
 from pipeline.matching_benchmark import (Frames, batched_ms_per_image, example_grid, explained_grid,  # noqa: E402
                                          markdown_table, miss_causes, render_frames, run_method, summarise,
@@ -217,7 +216,7 @@ def main_pairs(args, config: dict) -> None:
 
 
 def main() -> None:
-    args = tyro.cli(MatchingArgs, description=__doc__)
+    args = _runtime_env.parse_cli(MatchingArgs, __file__, description=__doc__)
     if args.methods is None:
         args.methods = PAIR_METHODS if args.pairs is not None else BENCHMARK_METHODS[args.variant]
     args.out.mkdir(parents=True, exist_ok=True)

@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated
 
-import _runtime_env  # noqa: F401,E402  (before torch)
+import _runtime_env  # noqa: E402  (before torch)
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -76,7 +76,7 @@ class CollectArgs:
 
 def parse_args(argv=None) -> CollectArgs:
     argv = with_ray_default(sys.argv[1:] if argv is None else argv)
-    args = tyro.cli(CollectArgs, args=argv, default=CollectArgs.for_variant(variant_in(argv)), description=__doc__)
+    args = _runtime_env.parse_cli(CollectArgs, __file__, args=argv, default=CollectArgs.for_variant(variant_in(argv)), description=__doc__)
     relocalise = relocalise_problem(args.data.num_axes, DEFAULT_SCALE_SOURCE, args.data.relocalise)
     config = matcher_config(args.data.matcher)
     matcher = scale_matcher_problem(args.data.num_axes, config.name, config.estimates_scale)

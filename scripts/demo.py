@@ -17,12 +17,11 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import _runtime_env  # noqa: F401,E402  (before torch)
+import _runtime_env  # noqa: E402  (before torch)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import collect_demos  # noqa: E402
 import evaluate as evaluate_script  # noqa: E402
-import tyro  # noqa: E402
 
 from pipeline.evaluation import final_error_table, markdown_table  # noqa: E402
 from pipeline.rl.train import TrainConfig, train  # noqa: E402
@@ -47,7 +46,7 @@ class DemoArgs:
 
 
 def main(argv=None):
-    args = tyro.cli(DemoArgs, args=argv, description=__doc__)
+    args = _runtime_env.parse_cli(DemoArgs, __file__, args=argv, description=__doc__)
     if args.out.exists():
         print(f"demo: replacing the previous report in {args.out}")
         shutil.rmtree(args.out)

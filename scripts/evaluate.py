@@ -41,11 +41,10 @@ from functools import partial
 from pathlib import Path
 from typing import Literal
 
-import _runtime_env  # noqa: F401,E402  (before torch)
+import _runtime_env  # noqa: E402  (before torch)
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_table, controller_factory,  # noqa: E402
@@ -156,7 +155,7 @@ def checkpoint_problem(path: Path) -> str | None:
 def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     """The arguments, the checkpoints by label and the controllers to run."""
     argv = with_ray_default(sys.argv[1:] if argv is None else argv)
-    args = tyro.cli(EvalArgs, args=argv, default=EvalArgs.for_variant(variant_in(argv)), description=__doc__)
+    args = _runtime_env.parse_cli(EvalArgs, __file__, args=argv, default=EvalArgs.for_variant(variant_in(argv)), description=__doc__)
     checkpoints = {}
     for item in args.checkpoint:
         label, _, path = item.rpartition("=")

@@ -12,7 +12,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import _runtime_env  # noqa: F401  (before torch)
+import _runtime_env  # (before torch)
 
 import tyro  # noqa: E402
 
@@ -32,7 +32,7 @@ class RepairArgs:
 
 
 def main(argv=None) -> int:
-    args = tyro.cli(RepairArgs, args=sys.argv[1:] if argv is None else argv, description=__doc__)
+    args = _runtime_env.parse_cli(RepairArgs, __file__, args=sys.argv[1:] if argv is None else argv, description=__doc__)
     if not (args.root / INFO_PATH).is_file():
         sys.exit(f"repair_dataset: {args.root} is not a LeRobot dataset (no {INFO_PATH})")
     check = check_dataset(args.root)

@@ -12,7 +12,7 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import _runtime_env  # noqa: F401  (before torch)
+import _runtime_env  # (before torch)
 
 import gymnasium as gym
 import matplotlib
@@ -20,7 +20,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import tasks  # noqa: E402
@@ -43,7 +42,7 @@ class SampleArgs:
 
 
 def main():
-    args = tyro.cli(SampleArgs, description=__doc__)
+    args = _runtime_env.parse_cli(SampleArgs, __file__, description=__doc__)
     if args.episodes < 1:
         raise SystemExit("scene_samples: --episodes must be >= 1")
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -10,11 +10,10 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import _runtime_env  # noqa: F401  (before torch)
+import _runtime_env  # (before torch)
 
 import gymnasium as gym  # noqa: E402
 import imageio.v2 as imageio  # noqa: E402
-import tyro  # noqa: E402
 
 import tasks  # noqa: E402
 from pipeline.rollout import proportional_policy, run_episode  # noqa: E402
@@ -37,7 +36,7 @@ class StripArgs:
 
 
 def main(argv=None) -> dict:
-    args = tyro.cli(StripArgs, args=argv, description=__doc__)
+    args = _runtime_env.parse_cli(StripArgs, __file__, args=argv, description=__doc__)
     env = gym.make(tasks.ENV_ID, variant=args.variant)
     episode = run_episode(env, proportional_policy(args.gain), seed=args.seed, record=True)
     env.close()

@@ -15,11 +15,10 @@ import sys
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
-import _runtime_env  # noqa: F401  (before torch)
+import _runtime_env  # (before torch)
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-import tyro  # noqa: E402
 
 from pipeline.data import DatasetNotIntactError, require_intact  # noqa: E402
 from pipeline.distributed import connect, ray_sweep, with_ray_default  # noqa: E402
@@ -73,7 +72,7 @@ def markdown(results: dict[str, dict], configs: list[TrainConfig]) -> str:
 
 
 def main(argv=None) -> dict:
-    args = tyro.cli(SweepArgs, args=with_ray_default(sys.argv[1:] if argv is None else argv), description=__doc__)
+    args = _runtime_env.parse_cli(SweepArgs, __file__, args=with_ray_default(sys.argv[1:] if argv is None else argv), description=__doc__)
     configs = configs_of(args)
     taken = [c.out for c in configs if (c.out / "checkpoint.pt").exists()]
     if taken:

@@ -28,10 +28,9 @@ import json
 import sys
 from dataclasses import dataclass, fields
 
-import _runtime_env  # noqa: F401,E402  (before torch)
+import _runtime_env  # noqa: E402  (before torch)
 
 import torch  # noqa: E402
-import tyro  # noqa: E402
 
 from pipeline.data import DatasetNotIntactError  # noqa: E402
 from pipeline.perception import check_weights  # noqa: E402
@@ -61,7 +60,7 @@ def parse_args(argv=None) -> TrainConfig:
     argv = sys.argv[1:] if argv is None else argv
     default = TrainArgs.for_variant(variant_in(argv))
     default.out = None  # resolved from the parsed --seed, --bc-warmstart and --agent
-    args = tyro.cli(TrainArgs, args=argv, default=default, description=__doc__)
+    args = _runtime_env.parse_cli(TrainArgs, __file__, args=argv, default=default, description=__doc__)
     out = args.out
     shadowed = shadowed_sac_options(args.sac) if args.bc_warmstart else []
     relocalise = relocalise_problem(variant_action_dim(args.variant), DEFAULT_SCALE_SOURCE, args.relocalise)

@@ -1,5 +1,5 @@
-"""Bad inputs to the user scripts: each exits non-zero with one clear line (tyro's own error box for a
-value outside a flag's choices), no traceback, and changes no file. The list is docs/design.md's
+"""Bad inputs to the user scripts: each exits non-zero with one clear line (the parser's refusals
+too: a value outside a flag's choices, a number that is not one, an unknown flag), no traceback, and changes no file. The list is docs/design.md's
 "Bad inputs" table."""
 
 import hashlib
@@ -119,12 +119,15 @@ CASES = [
     ("repair_dataset", "{ws}/nonexistent", "is not a LeRobot dataset"),
     ("repair_dataset", "{ws}/a_file", "is not a LeRobot dataset"),
 ]
-CHOICE_CASES = [  # tyro refuses a value outside a flag's choices with its error box (exit status 2)
-    ("collect_demos", "--matcher nope --root {ws}/new", "invalid choice 'nope' for argument '--matcher'"),
-    ("train_sac", "--agent nope", "invalid choice 'nope' for argument '--agent'"),
-    ("evaluate", "--controllers nope", "invalid choice 'nope' for argument '--controllers'"),
-    ("evaluate", "--episodes many", "invalid"),
+PARSER_CASES = [  # refused by the command-line parser (scripts/_runtime_env.parse_cli), before any script code
+    ("collect_demos", "--matcher nope --root {ws}/new", "--matcher 'nope': choose from paper, paper_verified,"),
+    ("train_sac", "--agent nope", "--agent 'nope': choose from state, pixels"),
+    ("evaluate", "--controllers nope", "--controllers 'nope': choose from"),
+    ("evaluate", "--episodes many", "--episodes: invalid literal for int() with base 10: 'many' (see "),
+    ("train_sac", "--bogus 3", "unrecognised argument(s) --bogus 3 (see "),
+    ("sweep", "--seeds x", "--seeds: Could not find valid parse for arguments: ['x']"),
 ]
+CASES += PARSER_CASES
 
 
 @pytest.mark.parametrize("script, arguments, words", CASES, ids=[f"{s} {a}" for s, a, _ in CASES])
@@ -137,16 +140,6 @@ def test_a_bad_input_exits_with_one_clear_line_and_changes_nothing(workspace, ca
     assert message.startswith(f"{script}: ") or message.startswith("--variant"), message
     assert "\n" not in message and words.format(ws=workspace) in message, message
     assert "Traceback" not in capsys.readouterr().err
-    assert tree_digest(workspace) == before
-
-
-@pytest.mark.parametrize("script, arguments, words", CHOICE_CASES, ids=[f"{s} {a}" for s, a, _ in CHOICE_CASES])
-def test_a_value_outside_a_flag_s_choices_is_refused_by_the_parser(workspace, capsys, script, arguments, words):
-    before = tree_digest(workspace)
-    with pytest.raises(SystemExit) as refused:
-        SCRIPTS[script]([word.format(ws=workspace) for word in arguments.split()])
-    err = capsys.readouterr().err
-    assert refused.value.code == 2 and words in " ".join(err.replace("│", " ").split()) and "Traceback" not in err
     assert tree_digest(workspace) == before
 
 

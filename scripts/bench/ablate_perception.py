@@ -33,11 +33,10 @@ from pathlib import Path
 from typing import Literal
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401,E402  (before torch)
+import _runtime_env  # noqa: E402  (before torch)
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-import tyro  # noqa: E402
 
 from pipeline.rl.drq import PixelConfig  # noqa: E402
 from pipeline.rl.sac import SACConfig  # noqa: E402
@@ -192,7 +191,7 @@ def table(summaries: dict[str, dict]) -> str:
 
 
 def main(argv=None) -> dict:
-    args = tyro.cli(AblateArgs, args=argv, description=__doc__)
+    args = _runtime_env.parse_cli(AblateArgs, __file__, args=argv, description=__doc__)
     if args.seeds < 1 or args.online_episodes < 1:
         sys.exit("ablate_perception: --seeds and --online-episodes must be >= 1")
     if not set(args.only_seeds) <= set(range(args.seeds)):

@@ -19,12 +19,11 @@ import time
 from dataclasses import dataclass
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401  (before torch)
+import _runtime_env  # (before torch)
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-import tyro  # noqa: E402
 
 import tasks  # noqa: E402
 
@@ -146,7 +145,7 @@ class BenchArgs:
 
 
 def main(argv=None):
-    args = tyro.cli(BenchArgs, args=argv, description=__doc__)
+    args = _runtime_env.parse_cli(BenchArgs, __file__, args=argv, description=__doc__)
     torch.set_num_threads(args.threads)
     results = {}
     for variant in args.variant:

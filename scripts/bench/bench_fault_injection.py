@@ -37,10 +37,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401,E402  (before torch)
+import _runtime_env  # noqa: E402  (before torch)
 
 import numpy as np  # noqa: E402
-import tyro  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 POLL_S = 0.02
@@ -69,7 +68,7 @@ class FaultArgs:
 
 
 def parse_args(argv=None) -> FaultArgs:
-    return tyro.cli(FaultArgs, args=argv, description=__doc__)
+    return _runtime_env.parse_cli(FaultArgs, __file__, args=argv, description=__doc__)
 
 
 # ---------------------------------------------------------------------------------- collectors

@@ -17,12 +17,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401  (before torch)
+import _runtime_env  # (before torch)
 
 
 import collect_demos  # noqa: E402
 import torch  # noqa: E402
-import tyro  # noqa: E402
 
 from pipeline.data.validate import parquet_bytes  # noqa: E402
 from pipeline.rl.train import TrainConfig, train  # noqa: E402
@@ -43,7 +42,7 @@ class BenchArgs:
 
 
 def main(argv=None) -> dict:
-    args = tyro.cli(BenchArgs, args=argv, description=__doc__)
+    args = _runtime_env.parse_cli(BenchArgs, __file__, args=argv, description=__doc__)
     work = args.out or Path(tempfile.mkdtemp(prefix="bench_parallel_"))
     work.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)

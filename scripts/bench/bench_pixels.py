@@ -18,10 +18,9 @@ import time
 from dataclasses import dataclass
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401  (before torch)
+import _runtime_env  # (before torch)
 
 import torch  # noqa: E402
-import tyro  # noqa: E402
 
 from pipeline.perception import DEFAULT_MATCHER, make_matcher  # noqa: E402  (the paper preset)
 from pipeline.pixel_state import downsample  # noqa: E402
@@ -75,7 +74,7 @@ def timed(fn, n: int) -> float:
 
 
 def main() -> None:
-    args = tyro.cli(BenchArgs, description=__doc__)
+    args = _runtime_env.parse_cli(BenchArgs, __file__, description=__doc__)
     torch.set_num_threads(args.threads)
     g = torch.Generator().manual_seed(0)
     light = dict(utd_ratio=args.utd_ratio, batch_size=args.batch_size, actor_warmup_updates=0)

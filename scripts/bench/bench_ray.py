@@ -18,11 +18,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401  (before torch)
+import _runtime_env  # (before torch)
 
 
 import collect_demos  # noqa: E402
-import tyro  # noqa: E402
 
 from pipeline.data import DemoWriter  # noqa: E402
 from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
@@ -42,7 +41,7 @@ class BenchArgs:
 
 
 def main(argv=None) -> dict:
-    args = tyro.cli(BenchArgs, args=argv, description=__doc__)
+    args = _runtime_env.parse_cli(BenchArgs, __file__, args=argv, description=__doc__)
     work = Path(tempfile.mkdtemp(prefix="bench_ray_"))
     common = ["--episodes", str(args.episodes), "--seed", str(args.seed), "--noise", "0.3",
               "--num-envs", str(args.workers)]

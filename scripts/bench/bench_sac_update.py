@@ -7,10 +7,9 @@ import time
 from dataclasses import dataclass
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401  (before torch)
+import _runtime_env  # (before torch)
 
 import torch  # noqa: E402
-import tyro  # noqa: E402
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.gaussian_actor.configuration_gaussian_actor import GaussianActorConfig
 from lerobot.policies.gaussian_actor.modeling_gaussian_actor import GaussianActorPolicy
@@ -59,7 +58,7 @@ class BenchArgs:
 
 
 def main() -> None:
-    args = tyro.cli(BenchArgs, description=__doc__)
+    args = _runtime_env.parse_cli(BenchArgs, __file__, description=__doc__)
     torch.set_num_threads(args.threads)
     g = torch.Generator().manual_seed(0)
     n = 10_000

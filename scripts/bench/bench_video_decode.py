@@ -16,10 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401  (before torch)
+import _runtime_env  # (before torch)
 
 import numpy as np  # noqa: E402
-import tyro  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
 from pipeline.data import IMAGE_KEY  # noqa: E402
@@ -49,7 +48,7 @@ def decode(root: Path, backend: str, indices: list[int]) -> tuple[float, np.ndar
 
 
 def main(argv=None) -> dict:
-    args = tyro.cli(BenchArgs, args=argv, description=__doc__)
+    args = _runtime_env.parse_cli(BenchArgs, __file__, args=argv, description=__doc__)
     if not (args.root / "meta" / "info.json").is_file():
         sys.exit(f"bench_video_decode: --root {args.root} is not a LeRobot dataset (no meta/info.json)")
     total = LeRobotDataset(f"local/{args.root.name}", root=args.root, video_backend="pyav").num_frames

@@ -15,11 +15,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401,E402  (before torch)
+import _runtime_env  # noqa: E402  (before torch)
 
 import numpy as np  # noqa: E402
 
-import tyro  # noqa: E402
 
 from pipeline.data import DemoWriter  # noqa: E402
 
@@ -33,7 +32,7 @@ class WriterArgs:
 
 
 def main(argv=None) -> dict:
-    args = tyro.cli(WriterArgs, args=argv, description=__doc__)
+    args = _runtime_env.parse_cli(WriterArgs, __file__, args=argv, description=__doc__)
     if args.root.exists():
         shutil.rmtree(args.root)
     takes_seed = "seed" in inspect.signature(DemoWriter.end_episode).parameters  # trees before the run log

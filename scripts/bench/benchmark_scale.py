@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401  (before torch)
+import _runtime_env  # (before torch)
 
 import gymnasium as gym  # noqa: E402
 import matplotlib  # noqa: E402
@@ -35,7 +35,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import tasks  # noqa: E402
@@ -145,7 +144,7 @@ def save_plot(path: Path, heights: np.ndarray, errors: dict[str, np.ndarray]) ->
 
 
 def main(argv=None) -> dict:
-    args = tyro.cli(ScaleArgs, args=argv, description=__doc__)
+    args = _runtime_env.parse_cli(ScaleArgs, __file__, args=argv, description=__doc__)
     if args.scenes < 1:
         raise SystemExit("benchmark_scale: --scenes must be >= 1")
     torch.set_num_threads(args.threads)

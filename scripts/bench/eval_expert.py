@@ -15,11 +15,10 @@ from dataclasses import dataclass
 from typing import Literal
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401  (before torch)
+import _runtime_env  # (before torch)
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
-import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import tasks  # noqa: E402
@@ -46,7 +45,7 @@ class ExpertArgs:
 
 
 def main(argv=None) -> dict:
-    args = tyro.cli(ExpertArgs, args=argv, description=__doc__)
+    args = _runtime_env.parse_cli(ExpertArgs, __file__, args=argv, description=__doc__)
     env = gym.make(tasks.ENV_ID, variant=args.variant, control_mode=args.control_mode)
     height_error = {}
 

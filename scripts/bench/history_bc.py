@@ -19,11 +19,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401,E402  (before torch)
+import _runtime_env  # noqa: E402  (before torch)
 
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
-import tyro  # noqa: E402
 
 from pipeline.evaluation import EVAL_SEED_OFFSET, agent_policy, by_psi, by_psi_table, evaluate  # noqa: E402
 from pipeline.rl.demos import demo_buffer  # noqa: E402
@@ -80,7 +79,7 @@ def heldout_fit(sac: SACConfig, demos, holdout: float) -> dict:
 
 
 def main(argv=None) -> dict:
-    args = tyro.cli(HistoryBCArgs, args=argv, description=__doc__)
+    args = _runtime_env.parse_cli(HistoryBCArgs, __file__, args=argv, description=__doc__)
     if not 0 <= args.holdout < 1 or args.episodes < 0:
         sys.exit(f"history_bc: --holdout must be in [0, 1) and --episodes >= 0, got {args.holdout}, {args.episodes}")
     if not (args.demos / "meta" / "info.json").is_file():

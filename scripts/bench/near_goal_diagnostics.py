@@ -32,11 +32,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import _paths  # noqa: F401,E402  (scripts/ on sys.path)
-import _runtime_env  # noqa: F401,E402  (before torch)
+import _runtime_env  # noqa: E402  (before torch)
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-import tyro  # noqa: E402
 
 from pipeline.servo_state import HALF_IMAGE_PX  # noqa: E402
 from pipeline.rl.demos import demo_buffer  # noqa: E402
@@ -87,7 +86,7 @@ def diagnose(agent: SACAgent, obs: torch.Tensor, expert_action: torch.Tensor, ga
 
 
 def main(argv=None) -> dict:
-    args = tyro.cli(DiagnosticsArgs, args=argv, description=__doc__)
+    args = _runtime_env.parse_cli(DiagnosticsArgs, __file__, args=argv, description=__doc__)
     missing = [item for item in args.checkpoint if not Path(item.rpartition("=")[2]).is_file()]
     if missing:
         raise SystemExit(f"near_goal_diagnostics: --checkpoint {' '.join(missing)}: not a file "
