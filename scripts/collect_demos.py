@@ -34,7 +34,7 @@ import tyro  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from pipeline.data import DatasetLockedError, DemoWriter, check_dataset, default_state_names  # noqa: E402
-from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
+from pipeline.data.collect import CollectConfig, demonstration_episodes  # noqa: E402
 from pipeline.distributed import WorkerDied, with_ray_default  # noqa: E402
 from pipeline.perception import check_weights  # noqa: E402
 from pipeline.perception.config import matcher_config  # noqa: E402
@@ -126,7 +126,7 @@ def main(argv=None) -> dict:
         if repeated := sorted(writer.recorded_seeds.intersection(seeds)):
             sys.exit(f"collect_demos: {args.root} already holds episodes of seeds {repeated[0]}..{repeated[-1]}; "
                      "choose another --seed")
-        progress = tqdm(expert_episodes(seeds, config, args.num_envs, ray_address=args.ray), total=len(seeds),
+        progress = tqdm(demonstration_episodes(seeds, config, args.num_envs, ray_address=args.ray), total=len(seeds),
                         unit="episode")
         stop = _StopOnCtrlC()
         try:

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.data.collect import PROBE_ACTION, DartExpert
+from pipeline.data.collect import PROBE_ACTION, DartDemonstrator
+from pipeline.demonstrators import ExpertDemonstrator
 from pipeline.expert import MinkExpert
 from pipeline.perception.base import TemplateMatcher
 from pipeline.servo_state import state_layout
@@ -90,7 +91,7 @@ def test_the_probing_expert_probes_first_at_every_reset_and_the_probe_reveals_ps
     """The first ``probe_steps`` actions are the noise-free probe (recorded as the label too), then the
     DART expert servoes; the probe moves the target opposite to the flange's x axis seen in the true
     image, -(cos psi, -sin psi) (see the flange-velocity test), so a history holding it identifies psi."""
-    policy = DartExpert(MinkExpert.from_env(env), noise=0.3, num_envs=1, probe_steps=2)
+    policy = DartDemonstrator(ExpertDemonstrator(MinkExpert.from_env(env)), noise=0.3, num_envs=1, probe_steps=2)
     for seed in (5, 6):
         obs, _ = env.reset(seed=seed)
         policy.reset([0], [seed])

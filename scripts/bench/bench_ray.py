@@ -24,7 +24,7 @@ import _runtime_env  # (before torch)
 import collect_demos  # noqa: E402
 
 from pipeline.data import DemoWriter  # noqa: E402
-from pipeline.data.collect import CollectConfig, expert_episodes  # noqa: E402
+from pipeline.data.collect import CollectConfig, demonstration_episodes  # noqa: E402
 from pipeline.data.validate import parquet_bytes  # noqa: E402
 
 
@@ -52,7 +52,7 @@ def main(argv=None) -> dict:
         remote = collect_demos.main(["--root", str(work / "ray"), *common, "--ray"])
         print("== driver write limit")
         seeds = list(range(args.seed, args.seed + args.episodes))
-        episodes = list(expert_episodes(seeds, CollectConfig(noise=0.3), args.workers, ray_address="local"))
+        episodes = list(demonstration_episodes(seeds, CollectConfig(noise=0.3), args.workers, ray_address="local"))
         start = time.perf_counter()
         with DemoWriter(work / "write_only") as writer:
             for episode in episodes:

@@ -22,7 +22,9 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import tasks  # noqa: E402
-from pipeline.data.collect import make_dart_expert  # noqa: E402
+from pipeline.data.collect import DartDemonstrator  # noqa: E402
+from pipeline.demonstrators import ExpertDemonstrator  # noqa: E402
+from pipeline.expert import MinkExpert  # noqa: E402
 from pipeline.rollout import run_episodes, summarize  # noqa: E402
 
 
@@ -55,7 +57,8 @@ def main(argv=None) -> dict:
     start = time.time()
     seeds = [args.seed + i for i in range(args.episodes)]
     episodes = []
-    expert = make_dart_expert(env, args.noise, args.probe_steps)
+    expert = DartDemonstrator(ExpertDemonstrator(MinkExpert.from_env(env)), args.noise, env.unwrapped.num_envs,
+                              args.probe_steps)
     for episode in tqdm(run_episodes(env, expert, seeds, on_step=keep_height),
                         total=len(seeds), unit="episode"):
         episodes.append(episode)
