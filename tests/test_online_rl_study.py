@@ -42,3 +42,13 @@ def test_the_table_has_a_line_per_cell_and_the_curves_a_panel_pair_per_demonstra
     assert [p.name for p in paths] == ["curves_realistic_expert.png"]
     image = matplotlib.image.imread(paths[0])
     assert image.shape[:2] == (396, 1100) and np.ptp(image[..., :3]) > 0.5
+
+
+def test_the_time_optimal_bound_is_the_larger_image_axis_at_the_speed_limit():
+    truth = np.zeros(len(online_rl_study.ENVIRONMENT_STATE_NAMES))
+    truth[online_rl_study.TRUE_ERROR] = 0.3, 0.4  # ||e0|| = 0.5 (64 px)
+    truth[online_rl_study.CAMERA_Z], truth[online_rl_study.TARGET_Z] = 0.32, 0.02  # 0.3 m above the target
+    speed = 0.005 / 0.3 / np.tan(np.deg2rad(30))  # 5 mm per 0.1 s step, 60 degree field of view
+    assert online_rl_study.bound_steps(truth) == pytest.approx((0.5 / np.sqrt(2) - 0.1) / speed)  # ~7.5 steps
+    truth[online_rl_study.TRUE_ERROR] = 0.05, 0.0  # already within the threshold
+    assert online_rl_study.bound_steps(truth) == 0.0

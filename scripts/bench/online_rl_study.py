@@ -9,8 +9,12 @@ seeds 1000 s, 1000 s + 1, ... (so the seeds differ in their demos too, which at 
 variance). Per (cell, seed): ``train_sac.py --bc-warmstart`` for ``--online-episodes`` (held-out
 evaluations every ``--eval-every``), then BC alone (``agent_bc.pt``) and BC + SAC on the same
 ``--final-episodes`` held-out seeds. Per (variant, demonstrator): the demonstrator itself on those
-seeds, and the time-optimal bound of each: the camera's distance to its goal pose / (MAX_SPEED x dt)
-steps (the speed limit taken on the velocity's norm; per-axis clipping allows up to sqrt(A) less).
+seeds, and the time-optimal bound of each episode: the fewest steps in which any policy under the
+speed limit can bring the image error under the threshold. At MAX_SPEED the target moves at most
+v = MAX_SPEED dt / Z / tan(fov / 2) (normalised image units per step, Z the camera's height above the
+target, the nominal focal length) along each image axis, so from an initial error e0 it takes at least
+(||e0|| / sqrt(2) - E_THRESH) / v steps (the larger axis is at least ||e0|| / sqrt(2); the velocity
+loop's lag and a 3-axis variant's height only add to it).
 
 Resumable: a finished run (``final_eval.json``), an evaluation or a dataset is never redone; an
 interrupted run resumes from its checkpoint. Writes ``<out>/results.json``, ``<out>/results.md`` and
@@ -43,16 +47,22 @@ from pipeline.recipes import RECIPES  # noqa: E402
 from pipeline.rl.train import EVAL_LOG, TrainConfig, train  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
 from pipeline.stats import wilson_interval  # noqa: E402
-from tasks.ur5e import UR5eWristCam  # noqa: E402
-from tasks.visual_servo import CONTROL_FREQ  # noqa: E402
+from tasks.ur5e import WRIST_CAMERA_FOV, UR5eWristCam  # noqa: E402
+from tasks.visual_servo import CONTROL_FREQ, UR5eVisualServoEnv  # noqa: E402
 
 DEFAULT_CELLS = (*(f"{v}:expert:{n}" for v in ("realistic", "hard") for n in (1, 3, 10, 30)), "default:expert:1",
                  "realistic:ibvs:10", "realistic:operator:10", "default:ibvs:10", "default:operator:10")
 DEMO_SEED_STRIDE = 1000
-CAMERA = [ENVIRONMENT_STATE_NAMES.index(f"camera_{a}") for a in "xyz"]
-GOAL_CAMERA = [ENVIRONMENT_STATE_NAMES.index(f"goal_camera_{a}") for a in "xyz"]
+TRUE_ERROR = [ENVIRONMENT_STATE_NAMES.index(f"true_error_{a}") for a in "xy"]
+CAMERA_Z, TARGET_Z = ENVIRONMENT_STATE_NAMES.index("camera_z"), ENVIRONMENT_STATE_NAMES.index("target_z")
 STEP_METRES = UR5eWristCam.MAX_SPEED / CONTROL_FREQ
-"""The farthest the camera moves in one control step at the speed limit (m)."""
+"""The farthest the camera moves along one axis in one control step at the speed limit (m)."""
+
+
+def bound_steps(truth: np.ndarray) -> float:
+    """The time-optimal bound (module docstring) from an episode's first privileged truth row."""
+    image_speed = STEP_METRES / (truth[CAMERA_Z] - truth[TARGET_Z]) / np.tan(WRIST_CAMERA_FOV / 2)
+    return max(0.0, float(np.linalg.norm(truth[TRUE_ERROR])) / np.sqrt(2) - UR5eVisualServoEnv.E_THRESH) / image_speed
 
 
 @dataclass
@@ -107,10 +117,9 @@ def demonstrator_eval(variant: str, demonstrator: str, episodes: int) -> dict:
     rows = []
     for episode in tqdm(demonstration_episodes(seeds, config), total=episodes, desc=f"{variant} {demonstrator}",
                         unit="episode", leave=False):
-        truth = episode.frames[0]["environment_state"]
-        distance = float(np.linalg.norm(truth[GOAL_CAMERA] - truth[CAMERA]))
         rows.append(dict(success=episode.success, final_px_error=episode.final_px_error,
-                         steps_to_threshold=episode.steps_to_threshold, bound_steps=distance / STEP_METRES))
+                         steps_to_threshold=episode.steps_to_threshold,
+                         bound_steps=bound_steps(episode.frames[0]["environment_state"])))
         episode.frames.clear()
     return summary(rows) | dict(median_bound_steps=float(np.median([r["bound_steps"] for r in rows])))
 
