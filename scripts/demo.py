@@ -14,7 +14,7 @@
 import json
 import shutil
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import _runtime_env  # noqa: F401,E402  (before torch)
@@ -25,6 +25,7 @@ import evaluate as evaluate_script  # noqa: E402
 import tyro  # noqa: E402
 
 from pipeline.evaluation import final_error_table, markdown_table  # noqa: E402
+from pipeline.rl.sac import SACConfig  # noqa: E402
 from pipeline.rl.train import TrainConfig, train  # noqa: E402
 
 
@@ -37,7 +38,11 @@ class DemoArgs:
     online_episodes: int = 30
     """Online SAC episodes per training run."""
     eval_episodes: int = 20
-    """Held-out episodes per controller."""
+    """Held-out episodes per controller (the training curves' evaluations use at most 10)."""
+    max_episode_steps: int | None = None
+    """Horizon of the training runs' episodes (None: the task's 200 steps); small values make a smoke test."""
+    sac: SACConfig = field(default_factory=SACConfig)
+    """SAC settings of both training runs (pretraining steps, batch size, ...)."""
     seed: int = 0
     """Seed of the demos and of the training runs."""
     skip_scratch: bool = False
@@ -63,7 +68,9 @@ def main(argv=None):
         print(f"== 2/4 SAC ({'BC warm start' if warm else 'from scratch'})")
         trained[name] = train(TrainConfig(out=args.out / name, bc_warmstart=warm, demos=demos if warm else None,
                                           online_episodes=args.online_episodes, seed=args.seed, eval_every=10,
-                                          eval_episodes=10, final_eval_episodes=args.eval_episodes))
+                                          eval_episodes=min(10, args.eval_episodes),
+                                          final_eval_episodes=args.eval_episodes,
+                                          max_episode_steps=args.max_episode_steps, sac=args.sac))
     print("== 3/4 evaluation")
     checkpoints = [f"bc_only={args.out / 'warm' / 'agent_bc.pt'}", f"bc_sac={args.out / 'warm' / 'agent.pt'}"]
     if "scratch" in trained:

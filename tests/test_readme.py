@@ -1,5 +1,6 @@
-"""The README is true: every ``scripts/*.py`` command it shows exists, takes ``--help`` and knows
-every flag the README gives it; the cheap ones run for real as written."""
+"""The README is true: every ``scripts/*.py`` command it shows exists and knows every flag the README
+gives it; every script (``scripts/bench/`` too) takes ``--help``, all of them in one interpreter; the
+cheap commands run for real as written."""
 
 import json
 import re
@@ -9,6 +10,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from pictures import figure_shape, read_png
 
 REPO = Path(__file__).resolve().parents[1]
 CHEAP = {"servo_strip.py"}
@@ -42,15 +45,40 @@ def test_readme_shows_the_entry_points():
         assert words[0] == ".venv/bin/python", f"run scripts with the project's venv: {' '.join(words)}"
 
 
+SCRIPTS = sorted(str(p.relative_to(REPO)) for folder in ("scripts", "scripts/bench") for p in (REPO / folder).glob("*.py")
+                 if "__main__" in p.read_text())
+"""Every entry point: the user's scripts and the benchmarks."""
+
+HELP_ALL = """
+import contextlib, io, json, runpy, sys
+texts = {}
+for script in sys.argv[1:]:
+    sys.path.insert(0, script.rpartition("/")[0])  # as `python SCRIPT` does (kept: the later ones import them)
+    sys.argv, printed = [script, "--help"], io.StringIO()
+    try:
+        with contextlib.redirect_stdout(printed):
+            runpy.run_path(script, run_name="__main__")
+    except SystemExit as stop:
+        if stop.code not in (0, None):
+            raise
+    texts[script] = printed.getvalue()
+print(json.dumps(texts))
+"""
+"""``SCRIPT --help`` of each script named, run as ``__main__`` in this one interpreter: {script: help}."""
+
+
 @pytest.fixture(scope="module")
 def help_texts() -> dict[str, str]:
-    texts = {}
-    for script in sorted({script_of(c) for c in COMMANDS}):
-        result = subprocess.run([sys.executable, script, "--help"], cwd=REPO, capture_output=True, text=True,
-                                timeout=300)
-        assert result.returncode == 0, f"{script} --help failed:\n{result.stderr[-2000:]}"
-        texts[script] = result.stdout
-    return texts
+    result = subprocess.run([sys.executable, "-c", HELP_ALL, *SCRIPTS], cwd=REPO, capture_output=True, text=True)
+    assert result.returncode == 0, f"--help failed:\n{result.stderr[-3000:]}"
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def test_every_script_takes_help_and_says_what_it_does(help_texts):
+    assert set(help_texts) == set(SCRIPTS) and {"scripts/demo.py", "scripts/sweep.py"} <= set(SCRIPTS)
+    assert sum(s.startswith("scripts/bench/bench_") for s in SCRIPTS) >= 6
+    for script, text in help_texts.items():
+        assert re.search(r"usage: |--help", text) and len(text.splitlines()) >= 3, f"{script} --help:\n{text}"
 
 
 @pytest.mark.parametrize("words", COMMANDS, ids=lambda words: " ".join(words[1:4]))
@@ -68,5 +96,6 @@ def test_cheap_commands_run_as_written(words, tmp_path):
     result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.loads(result.stdout.strip().splitlines()[-1])
-    assert summary["success"] and Path(summary["strip"]).stat().st_size > 0
+    strip = read_png(Path(summary["strip"]))
+    assert summary["success"] and strip.shape[0] == figure_shape(1, 2.6)[0] and strip.shape[1] % round(2.3 * 110) == 0
     assert "Traceback" not in result.stderr and "Svt[info]" not in result.stderr
