@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from rerun.experimental import RrdReader
 
 import tasks
 from pipeline.data import (DEFAULT_TASK, IMAGE_KEY, DatasetDamagedError, DatasetLockedError, DemoWriter,
@@ -217,7 +218,7 @@ def test_wrong_state_length_is_rejected(episodes, tmp_path):
             writer.add_frame(**dict(episodes[0][0], state=np.zeros(4)))
 
 
-def test_lerobot_dataset_viz_writes_an_rrd(written, tmp_path):
+def test_lerobot_dataset_viz_writes_an_rrd_of_the_episode_s_frames(written, episodes, tmp_path):
     viz = Path(sys.executable).parent / "lerobot-dataset-viz"
     out = tmp_path / "viz"
     result = subprocess.run(
@@ -225,8 +226,28 @@ def test_lerobot_dataset_viz_writes_an_rrd(written, tmp_path):
          "--save", "1", "--output-dir", str(out), "--num-workers", "0"],
         capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     assert result.returncode == 0, result.stderr[-2000:]
-    rrd = out / f"local_{written.name}_episode_0.rrd"
-    assert rrd.is_file() and rrd.stat().st_size > 0
+    logged = rrd_rows(out / f"local_{written.name}_episode_0.rrd")
+    frames = [(frame_index, np.asarray(buffer[0], np.uint8), fmt[0])
+              for frame_index, (buffer, fmt) in sorted(logged["/observation.images.wrist"].items())]
+    assert [f for f, _, _ in frames] == list(range(STEPS))  # one wrist image per frame of episode 0
+    assert all((fmt["width"], fmt["height"]) == (256, 256) and image.size == 256 * 256 * 3 for _, image, fmt in frames)
+    for (_, image, _), frame in zip(frames, episodes[0]):  # the episode's own frames, through the video codec
+        assert np.abs(image.reshape(256, 256, 3).astype(int) - frame["image"]).mean() < 4
+    actions = [logged["/action"][f][0] for f in range(STEPS)]  # Scalars: one value per action axis
+    np.testing.assert_array_equal(np.array(actions, np.float32), [frame["action"] for frame in episodes[0]])
+
+
+def rrd_rows(path: Path) -> dict[str, dict[int, tuple]]:
+    """What a rerun recording logged: per entity path, frame index -> the row's other values."""
+    rows: dict[str, dict[int, tuple]] = {}
+    for chunk in RrdReader(path).store().stream().to_chunks():
+        batch = chunk.to_record_batch().to_pydict()
+        if "frame_index" not in batch:
+            continue
+        values = [k for k in batch if ":" in k]  # the archetype's components, e.g. Image:buffer, Image:format
+        for row, frame_index in enumerate(batch["frame_index"]):
+            rows.setdefault(chunk.entity_path, {})[frame_index] = tuple(batch[k][row] for k in values)
+    return rows
 
 
 # ---------------------------------------------------------------------------------- crash safety

@@ -7,10 +7,12 @@ from ``requirements/lock-ray.txt``; CI runs it after ``make test``)."""
 import json
 import os
 import secrets
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 from pathlib import Path
 
@@ -163,9 +165,13 @@ def test_a_head_and_a_worker_with_a_token_collect_what_a_local_run_collects(tmp_
     env = {k: v for k, v in os.environ.items() if k != "RAY_AUTH_TOKEN"} | {"RAY_AUTH_TOKEN_PATH": str(token)}
     ip, port = ray.util.get_node_ip_address(), free_port()
     address = f"{ip}:{port}"
+    # the head's session files (and the address a bare ray.init() would join) in a folder of their own,
+    # with a path short enough for its Unix sockets
+    temp_dir = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))
     nodes = []
     try:
-        nodes.append(start_node(["--head", "--node-ip-address", ip, "--port", str(port), "--num-cpus", "0"], env))
+        nodes.append(start_node(["--head", "--node-ip-address", ip, "--port", str(port), "--num-cpus", "0",
+                                 "--temp-dir", str(temp_dir)], env))
         nodes.append(start_node(["--address", address, "--node-ip-address", ip, "--num-cpus", "2"], env))
         collect = [sys.executable, str(REPO / "scripts" / "collect_demos.py"), "--episodes", "2", *CHEAP,
                    "--ray", address, "--num-envs", "2"]
@@ -185,3 +191,4 @@ def test_a_head_and_a_worker_with_a_token_collect_what_a_local_run_collects(tmp_
         for node, _ in reversed(nodes):
             os.killpg(node.pid, signal.SIGKILL)
             node.wait()
+        shutil.rmtree(temp_dir, ignore_errors=True)
