@@ -4,7 +4,8 @@ episodes' losses, so that the ``make demo`` table cannot drift unnoticed.
 ``make demo``'s numbers move with anything on the chain's path (the expert, the matcher, the renderer,
 the SAC update, the order in which random numbers are drawn); each of those moves these figures too. The
 values were printed by this test's ``short_chain`` on this project's CPU renderer (Mesa lavapipe) at one
-torch thread; a legitimate change to the chain updates them in the same commit and says why."""
+torch thread; a legitimate change to the chain updates them in the same commit and says why.
+Regression pins: printed at commit 448d1de (``PINNED`` below)."""
 
 import csv
 import sys

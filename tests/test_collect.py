@@ -1,11 +1,12 @@
 """scripts/collect_demos.py end to end: real sim, real matcher, real mink expert, real LeRobot files."""
 
+import hashlib
 import json
+import os
 import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,9 @@ def dataset(tmp_path_factory):
 
 
 def tree_digest(root: Path) -> dict:
-    return {str(p.relative_to(root)): p.stat().st_size for p in sorted(root.rglob("*")) if p.is_file()}
+    """sha256 of every file under ``root``: a refused command changed nothing, not even a byte."""
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def test_summary_and_dataset_agree(dataset):
@@ -109,22 +112,23 @@ def test_a_regular_file_as_root_is_refused_before_anything_is_written(tmp_path):
 
 
 def test_sigint_keeps_finished_episodes(tmp_path):
-    root, log = tmp_path / "interrupted", tmp_path / "collect.log"
-    with open(log, "wb") as sink:
-        process = subprocess.Popen(
-            [sys.executable, str(REPO / "scripts" / "collect_demos.py"), "--episodes", "200", "--root", str(root)],
-            cwd=REPO, stdout=sink, stderr=subprocess.STDOUT,
-            # a shell's background job inherits SIGINT ignored; the child must see Ctrl-C
-            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-        deadline = time.time() + 240
-        while not re.search(rb"\b[1-9]\d*/200 \[", log.read_bytes()):  # tqdm: at least one episode written
-            if time.time() > deadline or process.poll() is not None:
-                process.kill()
-                pytest.fail("no episode was written within 240 s:\n" + log.read_text()[-2000:])
-            time.sleep(0.2)
-        process.send_signal(signal.SIGINT)
-        process.wait(timeout=120)
-    text = log.read_text()
+    """Ctrl-C once the progress bar shows an episode written (its output read as it comes, no clock): the
+    run exits 130 with every finished episode committed."""
+    root = tmp_path / "interrupted"
+    process = subprocess.Popen(
+        [sys.executable, str(REPO / "scripts" / "collect_demos.py"), "--episodes", "200", "--root", str(root)],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        # a shell's background job inherits SIGINT ignored; the child must see Ctrl-C
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    output = b""
+    while not re.search(rb"\b[1-9]\d*/200 \[", output):  # tqdm: at least one episode written
+        chunk = os.read(process.stdout.fileno(), 65536)
+        if not chunk:  # the collector exited first
+            process.wait()
+            pytest.fail(f"exit {process.returncode} before an episode was written:\n" + output.decode()[-2000:])
+        output += chunk
+    process.send_signal(signal.SIGINT)
+    text = (output + process.communicate()[0]).decode()
     assert process.returncode == 130, text[-2000:]  # the run did not write what was asked
     summary = json.loads(text.strip().splitlines()[-1])
     assert summary["interrupted"] is True

@@ -1,6 +1,7 @@
 """The 3-axis state's scale error from registering the wrist image on the goal image."""
 
 import dataclasses
+import json
 import sys
 from pathlib import Path
 
@@ -8,6 +9,8 @@ import cv2
 import numpy as np
 import pytest
 import torch
+
+from pictures import figure_shape, read_png
 
 from pipeline.perception.goal_registration import GoalRegistration
 
@@ -62,8 +65,9 @@ def test_the_registration_curve_shows_the_goal_window_that_matches_the_wrist_win
     assert ncc(curve.wrist_window, curve.goal_windows[curve.best]) > 0.9 > ncc(curve.wrist_window, curve.goal_windows[unit])
     assert registration.curve(torch.from_numpy(view), registration.prepare(torch.from_numpy(goal[None]))[0],
                               torch.tensor((3.0, 100.0)), torch.tensor(goal_centre)) is None  # at the border
-    path = save_registration_views(tmp_path / "views.png", [("+1 cm", curve, float(np.log(1.2)))])
-    assert path.stat().st_size > 0
+    picture = read_png(save_registration_views(tmp_path / "views.png", [("+1 cm", curve, float(np.log(1.2)))]))
+    assert picture.shape == figure_shape(10, 2.6)  # one view: its three windows and its curve in one row
+    assert picture.std() > 10
 
 
 def test_the_registration_s_ncc_is_opencv_s_best_score_over_the_shifts():
@@ -130,13 +134,13 @@ def test_benchmark_scale_prints_both_sources_and_draws_the_plot(tmp_path):
     assert set(results["sources"]) == {"matcher", "goal_registration"}
     registration = results["sources"]["goal_registration"]
     assert registration["median_abs_error"] < 0.02 and set(registration["by_offset_cm"]) == {"-1.0", "+0.0", "+1.0"}
-    assert (tmp_path / "e_s_vs_height.png").stat().st_size > 0 and (tmp_path / "config.json").is_file()
-    assert (tmp_path / "registration_views.png").stat().st_size > 0  # -1, 0 and +1 cm, all in the image
+    assert read_png(tmp_path / "e_s_vs_height.png").shape == figure_shape(6, 4, dpi=120)
+    assert json.loads((tmp_path / "config.json").read_text())["offsets_cm"] == [-1.0, 0.0, 1.0]
+    views = read_png(tmp_path / "registration_views.png")
+    assert views.shape == figure_shape(10, 2.6 * 3)  # -1, 0 and +1 cm: one row each
 
 
 def test_demos_of_a_three_axis_variant_record_their_scale_source_and_old_ones_are_refused(tmp_path):
-    import json
-
     from pipeline.data.collect import CollectConfig
     from pipeline.rl.demos import check_demo_settings
 
@@ -153,8 +157,6 @@ def test_demos_of_a_three_axis_variant_record_their_scale_source_and_old_ones_ar
 
 
 def test_demos_recorded_without_relocalisation_are_refused_by_an_agent_that_relocalises(tmp_path):
-    import json
-
     from pipeline.data.collect import CollectConfig
     from pipeline.perception import PRESETS
     from pipeline.servo_state import scale_settings
@@ -184,7 +186,6 @@ def test_a_realistic_run_trained_on_the_matcher_scale_is_not_resumed(tmp_path):
 
 
 def test_demos_and_runs_record_the_matcher_s_configuration_and_demos_of_another_or_of_a_name_are_refused(tmp_path):
-    import json
     import re
 
     from pipeline.data.collect import CollectConfig
@@ -224,7 +225,9 @@ def test_relocalisation_finds_the_target_that_the_template_alone_misses():
     """Held-out realistic episode 1,000,007: on the first frame the scale matcher picks another object
     165 px away (the small, dark, partly covered target is its 4th place). The goal registration
     scores the target's place 0.90 and the match not at all, so relocalisation moves the match onto
-    the target; on a clear frame (1,000,001) it leaves the match alone. Off, nothing changes."""
+    the target; on a clear frame (1,000,001) it leaves the match alone. Off, nothing changes.
+    Regression pins: both seeds and the 165 px come from the held-out realistic evaluation with the scale
+    preset at commits 2aefe68 (1,000,007) and be94c4a (1,000,001); a renderer or task change may move them."""
     from pipeline.servo_env import make_servo_env
 
     env = make_servo_env("scale", variant="realistic")  # on by default where it applies
@@ -250,7 +253,8 @@ def test_a_match_that_jumps_to_a_look_alike_gives_way_to_the_place_near_the_last
     about 110 px away outscores the target on the first grid (0.64 against 0.61) and registers 0.61, above
     the weak-match bar. Without the jump check, stepping towards it brought the target back the next step
     and the two took turns to the end (21.9 px); with it, the place near the last match (the target) is
-    kept, and it stays on the target."""
+    kept, and it stays on the target. Regression pin: the seed, the step and the scores come from the held-out
+    realistic IBVS evaluation with the robust preset at commit b0e27a6."""
     from pipeline.evaluation import make_controller
     from pipeline.servo_state import RELOCALISE_JUMP_PX
     from pipeline.rollout import run_episode
@@ -357,13 +361,19 @@ def test_evaluate_draws_what_the_registration_compared_on_three_axis_variants_on
     """Held-out 1,000,118 fails under IBVS on the realistic scenes with the scale preset (the realistic recipe's
     robust one finds its half-hidden target): besides the registration picture, its re-run is drawn
     (failed_ibvs_SEED.png) and the matcher explains its matches (explained_ibvs_SEED.png), as the default task's
-    paper matcher does."""
+    paper matcher does. Regression pins: 1,000,118 and 1,000,013 are failures found by evaluate.py's held-out
+    runs at commits 3b196fa and faf7494; a task or matcher change that fixes them needs other seeds."""
     import evaluate
 
     evaluate.main(["--variant", "realistic", "--matcher", "scale", "--controllers", "ibvs", "--episodes", "1", "--seed-offset", "1000118",
                    "--threads", "1", "--out", str(tmp_path / "realistic")])
-    for picture in ("registration_ibvs.png", "failed_ibvs_1000118.png", "explained_ibvs_1000118.png"):
-        assert (tmp_path / "realistic" / picture).stat().st_size > 0
+    realistic = tmp_path / "realistic"
+    registration = read_png(realistic / "registration_ibvs.png")  # first, first relocalised (if any), last step
+    assert registration.shape[1:] == figure_shape(10, 2.6)[1:] and registration.shape[0] // 286 in (2, 3)
+    failed = read_png(realistic / "failed_ibvs_1000118.png")  # the template, 6 frames and a relocalised one if any
+    assert failed.shape[0] == 286 and failed.shape[1] % 253 == 0 and failed.shape[1] // 253 in (7, 8)
+    explained = read_png(realistic / "explained_ibvs_1000118.png")  # the first lost step (step 0) and the last
+    assert explained.shape == figure_shape(7.2, 3.3 * 2, dpi=90)
     # default held-out 1,000,013: IBVS fails (a look-alike), the expert after it does not
     evaluate.main(["--controllers", "ibvs", "expert", "--episodes", "1", "--seed-offset", "1000013", "--threads", "1",
                    "--out", str(tmp_path / "default")])
@@ -381,7 +391,7 @@ def test_a_failed_episode_replays_step_for_step_with_its_images_and_its_lost_ste
     from pipeline.evaluation import evaluate, lost_steps, make_controller, replay_recorded, replays
     from pipeline.servo_env import make_servo_env
 
-    env = make_servo_env("scale", variant="realistic")
+    env = make_servo_env("scale", variant="realistic", max_episode_steps=40)  # lost from step 0: 40 steps show it
     try:
         _, [episode] = evaluate(env, make_controller("ibvs", env), 1, 1_000_118)
         replay = replay_recorded(env, make_controller("ibvs", env), episode)

@@ -2,7 +2,6 @@
 
 import copy
 import threading
-import time
 
 import cv2
 import numpy as np
@@ -113,10 +112,15 @@ def test_batched_equals_unbatched(cnn):
 
 
 def test_prepared_template_broadcasts_over_images(cnn):
+    """One prepared template, two different images: each gets its own match, the one it gets alone."""
     image = textured_scene(8)
-    prepared = cnn.prepare(torch.from_numpy(image[60:92, 70:102].copy())[None])
-    result = cnn.match_batch(torch.from_numpy(np.stack([image, image])), prepared)
-    assert result.shape == (2, 3) and torch.allclose(result[0], result[1])
+    template = image[60:92, 70:102].copy()
+    shifted = np.roll(image, (9, -13), axis=(0, 1))
+    result = cnn.match_batch(torch.from_numpy(np.stack([image, shifted])), cnn.prepare(torch.from_numpy(template)[None]))
+    assert result.shape == (2, 3)
+    for row, alone in zip(result, (cnn.match(image, template), cnn.match(shifted, template))):
+        torch.testing.assert_close(row, torch.tensor(alone, dtype=row.dtype), atol=1e-4, rtol=0)
+    assert abs(float(result[1, 0] - result[0, 0]) + 13) < 1 and abs(float(result[1, 1] - result[0, 1]) - 9) < 1
 
 
 @pytest.mark.parametrize("dy, dx", [(0, 7), (5, -3), (-10, 13)])
@@ -276,14 +280,17 @@ def test_peaks_of_stacked_maps_are_each_map_s_own():
 
 
 def test_map_on_threads_shares_items_out_keeping_order_mode_and_errors():
-    """With 2 torch threads both threads take items, each on one intra-op thread in the caller's
-    inference mode, results in the items' order; with 4 threads and 2 items, two threads on 2 each; a
-    worker's error reaches the caller; with 1 thread it is a plain loop on the caller's thread."""
+    """With 2 torch threads both threads take items (the first two calls wait for each other at a barrier),
+    each on one intra-op thread in the caller's inference mode, results in the items' order; with 4 threads
+    and 2 items, two threads on 2 each; a worker's error reaches the caller only once the other thread has
+    finished its item, and no item is taken after it; with 1 thread it is a plain loop on the caller's thread."""
     threads = torch.get_num_threads()
     seen = []
+    both_taking = threading.Barrier(2)
 
     def work(item: int) -> int:
-        time.sleep(0.05)
+        if item < 2:
+            both_taking.wait(timeout=60)  # broken (an error) unless a second thread takes item 1 meanwhile
         seen.append((threading.get_ident(), torch.get_num_threads(), torch.is_inference_mode_enabled()))
         return item * item
 
@@ -295,23 +302,28 @@ def test_map_on_threads_shares_items_out_keeping_order_mode_and_errors():
         assert torch.get_num_threads() == 2
         torch.set_num_threads(4)
         seen.clear()
+        both_taking.reset()
         assert map_on_threads(work, range(2)) == [0, 1] and {n for _, n, _ in seen} == {2}
+
         torch.set_num_threads(2)
+        failing, finished, taken = threading.Event(), [], []
 
-        def fails(item: int) -> int:
-            if item == 3:
-                raise ValueError("item 3")
-            return work(item)
+        def fails_on_1(item: int) -> int:
+            taken.append(item)
+            if item == 1:
+                failing.set()
+                raise ValueError("item 1")
+            if item == 0:
+                failing.wait(timeout=60)  # item 0 is still running when item 1 fails
+                finished.append(item)
+            return item
 
-        seen.clear()
-        with pytest.raises(ValueError, match="item 3"):
-            map_on_threads(fails, range(12))
-        done = len(seen)
-        time.sleep(0.2)
-        assert done == len(seen) < 11  # every thread stopped before the error was raised, short of the end
+        with pytest.raises(ValueError, match="item 1"):
+            map_on_threads(fails_on_1, range(12))
+        assert finished == [0] and sorted(taken) == [0, 1]  # waited for item 0; nobody took item 2
         torch.set_num_threads(1)
         seen.clear()
-        assert map_on_threads(work, range(3)) == [0, 1, 4]
+        assert map_on_threads(work, range(2, 5)) == [4, 9, 16]
         assert {ident for ident, _, _ in seen} == {threading.get_ident()}
     finally:
         torch.set_num_threads(threads)
@@ -359,9 +371,11 @@ def test_hncc_batched_equals_unbatched_and_broadcasts(hncc):
     batched = hncc.match_batch(torch.from_numpy(images), torch.from_numpy(templates))
     single = torch.tensor([hncc.match(i, t) for i, t in zip(images, templates)])
     torch.testing.assert_close(batched, single, atol=1e-4, rtol=0)
-    prepared = hncc.prepare(torch.from_numpy(templates[:1]))
-    both = hncc.match_with_scale(torch.from_numpy(np.stack([images[0], images[0]])), prepared)
-    assert both.shape == (2, 4) and torch.allclose(both[0], both[1])
+    prepared = hncc.prepare(torch.from_numpy(templates[:1]))  # one template over two different images
+    both = hncc.match_with_scale(torch.from_numpy(images[:2]), prepared)
+    assert both.shape == (2, 4)
+    for k in range(2):
+        torch.testing.assert_close(both[k], hncc.match_with_scale(torch.from_numpy(images[k:k + 1]), prepared)[0])
     image, template, _ = look_alike_scene(3, 1)  # an ambiguous frame: its verification broadcasts too
     prepared = hncc.prepare(torch.from_numpy(template)[None])
     both = hncc.match_with_scale(torch.from_numpy(np.stack([textured_scene(5), image])), prepared)
@@ -760,9 +774,10 @@ def test_seeding_is_offline_and_idempotent(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
     path = seed_mobilenet_v2()
     assert path == tmp_path / "hub" / "checkpoints" / MOBILENET_V2_FILE and has_expected_hash(path)
-    start = time.perf_counter()
+    copied = path.stat()
     assert seed_mobilenet_v2() == path
-    assert time.perf_counter() - start < 2.0
+    again = path.stat()  # a good copy is left as it is: the same file, not written again
+    assert (again.st_ino, again.st_mtime_ns, again.st_size) == (copied.st_ino, copied.st_mtime_ns, copied.st_size)
 
 
 def test_the_real_weight_file_has_its_declared_full_sha256(cnn):

@@ -1,16 +1,30 @@
 """The benchmarks' ground truth and statistics: scenes (rendering is exercised by the script), zoomed
 scenes, real image pairs."""
 
+import gc
 import json
+import os
+import subprocess
+import sys
+import weakref
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import torch
 
-from pipeline.matching_benchmark import MISS_CAUSES, Frames, hits_of, subsets, target_component, zoom_frames
+from pipeline.matching_benchmark import (MISS_CAUSES, Frames, hits_of, render_frames, run_method, subsets,
+                                         target_component, zoom_frames)
+from pipeline.perception import PRESETS, MatcherConfig, make_matcher
+from pipeline.perception.hierarchical import LOOK_ALIKES, PART_VERIFICATIONS
+from pipeline.perception.real_pairs import ImagePair, box_iou, load_pairs, run_on_pairs, score_matches
 from pipeline.stats import wilson_interval
-from pipeline.perception.real_pairs import ImagePair, box_iou, load_pairs, score_matches
+from tasks.visual_servo import TEMPLATE_BOX
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "scripts"))
+from benchmark_matching import slow_on_pairs_note  # noqa: E402
 
 
 def test_wilson_interval_known_values():
@@ -110,12 +124,6 @@ def test_bad_pair_folders_say_what_is_wrong(tmp_path, problem, words):
 def test_each_pair_s_prepared_template_is_freed_before_the_next_is_made(tmp_path):
     """KTM's smallest templates are enlarged 5x with their images, and their spectra took about 9 GB: two
     pairs' prepared templates alive at once took the pair benchmark's peak from 12 to 16 GB (KTM pairs 116-118)."""
-    import gc
-    import weakref
-
-    from pipeline.perception import make_matcher
-    from pipeline.perception.real_pairs import run_on_pairs
-
     for number in (1, 2, 3):
         write_pair(tmp_path, number, [(1, 1), (2, 2)], [(10, 8, 16, 12), (14, 10, 16, 12)])
 
@@ -162,39 +170,31 @@ def test_iou_and_success_auc():
 def test_the_benchmark_s_last_line_carries_the_host_and_the_ratio_to_pixel_ncc(tmp_path):
     """Times from a shared host are only comparable within a run: the JSON line says how loaded the
     host was and gives each method's median over pixel NCC's."""
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
     pairs = tmp_path / "pairs"
     pairs.mkdir()
     for number in (1, 2):
         write_pair(pairs, number, [(1, 1), (2, 2)], [(10, 8, 16, 12), (14, 10, 16, 12)])
-    script = Path(__file__).resolve().parents[1] / "scripts" / "benchmark_matching.py"
-    done = subprocess.run([sys.executable, str(script), "--pairs", str(pairs), "--methods", "pixel_ncc", "orb",
-                           "--threads", "1", "--out", str(tmp_path / "out")], capture_output=True, text=True,
-                          check=True)
-    last = json.loads(done.stdout.strip().splitlines()[-1])
+    script = REPO / "scripts" / "benchmark_matching.py"
+    run = subprocess.Popen([sys.executable, str(script), "--pairs", str(pairs), "--methods", "pixel_ncc", "orb",
+                            "--threads", "1", "--out", str(tmp_path / "out")], stdout=subprocess.PIPE,
+                           stderr=subprocess.DEVNULL, text=True)
+    printed = run.stdout.read()
+    _, status, usage = os.wait4(run.pid, 0)  # this child's own resource use, as the kernel counted it
+    assert os.waitstatus_to_exitcode(status) == 0
+    last = json.loads(printed.strip().splitlines()[-1])
     assert set(last["host"]) == {"omp_wait_policy", "threads", "load_1min_start", "load_1min_end", "peak_rss_gb"}
     assert last["host"]["omp_wait_policy"] == "PASSIVE" and last["host"]["threads"] == 1
-    assert 0.1 < last["host"]["peak_rss_gb"] < 100  # torch alone is a few hundred MB; GB, not kB
-    assert last["methods"]["pixel_ncc"]["ms_vs_pixel_ncc"] == 1.0
+    # the peak resident memory it reports is the kernel's (ru_maxrss, kB) in GB: not kB, bytes or GiB
+    assert last["host"]["peak_rss_gb"] == pytest.approx(usage.ru_maxrss / 1e6, rel=0.05, abs=0.01)
     ratio = last["methods"]["orb"]["ms_per_match"] / last["methods"]["pixel_ncc"]["ms_per_match"]
     assert last["methods"]["orb"]["ms_vs_pixel_ncc"] == pytest.approx(ratio, abs=0.01)
+    saved = json.loads((tmp_path / "out" / "results.json").read_text())["methods"]
+    assert {n: m["ms_vs_pixel_ncc"] for n, m in saved.items()} == {n: m["ms_vs_pixel_ncc"] for n, m in last["methods"].items()}
 
 
 def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     """Rendered frames keep each template's picture; frames saved before that load without it, and a
     matcher that uses it (``uses_context``) then says to render them again."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    from pipeline.perception import PRESETS, MatcherConfig, make_matcher
-    from pipeline.matching_benchmark import render_frames, run_method
-    from tasks.visual_servo import TEMPLATE_BOX
-
     frames, _ = render_frames(2, 4, variant="realistic")
     x, y, w, h = TEMPLATE_BOX
     assert np.array_equal(frames.goal_images[:, y:y + h, x:x + w], frames.templates)
@@ -215,7 +215,7 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
     explained = [cascade.explain(torch.from_numpy(frames.images[i])[None], frames.prepared_templates(cascade, slice(i, i + 1)))
                  for i in range(2)]
     assert stood.dtype == bool and stood.tolist() == [e.escalated is False for e in explained]
-    script = Path(__file__).resolve().parents[1] / "scripts" / "benchmark_matching.py"
+    script = REPO / "scripts" / "benchmark_matching.py"
     done = subprocess.run([sys.executable, str(script), "--variant", "realistic", "--scenes", "2", "--frames",
                            str(tmp_path / "old.npz"), "--methods", "pixel_ncc", "photo",
                            "--out", str(tmp_path / "out")], capture_output=True, text=True)
@@ -247,15 +247,6 @@ def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
 
 def test_a_scale_searching_verified_fused_matcher_is_announced_as_slow_before_real_pairs():
     """KTM's photographs take such a matcher seconds per pair: the script says so and names the faster setting."""
-    import sys
-    from pathlib import Path
-
-    from pipeline.perception import PRESETS, make_matcher
-    from pipeline.perception.hierarchical import LOOK_ALIKES, PART_VERIFICATIONS
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    from benchmark_matching import slow_on_pairs_note
-
     look_alikes = PRESETS["scale"].replace(look_alikes=LOOK_ALIKES)  # five scales, verified
     assert "the photo preset (one scale, unverified)" in slow_on_pairs_note(make_matcher(look_alikes))
     halves = PRESETS["scale"].replace(parts="halves", verification=PART_VERIFICATIONS["halves"])
@@ -272,11 +263,6 @@ def test_the_pairs_benchmark_explains_each_hierarchical_method_on_its_pairs(tmp_
     """With ``--pairs``, a hierarchical method also gets explained_NAME.png (``real_pairs.explained_pairs``):
     here pair 1's search frame is its template frame shifted by (4, 2) px, so the match hits, and pair 2's is
     other noise, a miss; pixel NCC gets no such picture."""
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
     pairs = tmp_path / "pairs"
     pairs.mkdir()
     rng = np.random.default_rng(0)
@@ -287,7 +273,7 @@ def test_the_pairs_benchmark_explains_each_hierarchical_method_on_its_pairs(tmp_
             stem = pairs / f"pair{number:04d}_frm{label}_Seq_{label:04d}"
             cv2.imwrite(str(stem.with_suffix(".jpg")), image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 100])
             stem.with_suffix(".txt").write_text(",".join(map(str, box)) + "\n")
-    script = Path(__file__).resolve().parents[1] / "scripts" / "benchmark_matching.py"
+    script = REPO / "scripts" / "benchmark_matching.py"
     subprocess.run([sys.executable, str(script), "--pairs", str(pairs), "--methods", "pixel_ncc", "scale",
                     "--scales", "1.0", "--no-verify", "--examples", "2", "--threads", "1",
                     "--out", str(tmp_path / "out")], capture_output=True, text=True, check=True)

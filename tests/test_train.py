@@ -9,6 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
+
+from pictures import figure_shape, read_png
 
 from pipeline.perception import PRESETS
 
@@ -44,9 +47,9 @@ def test_tiny_warm_start_run_writes_logs_plots_and_resumes(tmp_path, demos):
     out = tmp_path / "run"
     first = train(tiny(out, demos, 1))
     assert first["online_episodes"] == 1 and "eval_success_rate" in first
-    for name in ("return_vs_episodes.png", "alpha_loss_vs_episodes.png", "success_vs_episodes.png",
-                 "config.json", "final_eval.json", "agent.pt", CHECKPOINT, "actions_final_eval.png"):
-        assert (out / name).stat().st_size > 0, name
+    for name in ("return_vs_episodes.png", "alpha_loss_vs_episodes.png", "success_vs_episodes.png"):
+        assert read_png(out / name).shape == figure_shape(5, 3.2), name
+    assert read_png(out / "actions_final_eval.png").shape == figure_shape(7, 1.7 * 3 + 0.6)  # x, y and the error
     failed = json.loads((out / "final_eval.json").read_text())["eval_failed_seeds"]
     assert failed == ([] if first["eval_success_rate"] == 1 else [EVAL_SEED_OFFSET])
     assert (out / f"failed_final_eval_{EVAL_SEED_OFFSET}.png").is_file() == bool(failed)  # drawn from its re-run
@@ -91,8 +94,13 @@ def snapshot(directory: Path) -> dict:
 def test_bc_only_run_with_no_online_episodes_evaluates_the_clone(tmp_path, demos):
     out = tmp_path / "bc_only"
     result = train(tiny(out, demos, 0))
-    assert result["online_episodes"] == 0 and 0.0 <= result["eval_success_rate"] <= 1.0
-    assert (out / "agent_bc.pt").stat().st_size > 0
+    final = json.loads((out / "final_eval.json").read_text())
+    assert result["online_episodes"] == 0 and result["eval_success_rate"] == final["eval_success_rate"]
+    assert final["eval_failed_seeds"] == ([] if final["eval_success_rate"] == 1 else [EVAL_SEED_OFFSET])
+    clone, evaluated = SACAgent.load(out / "agent_bc.pt"), SACAgent.load(out / "agent.pt")
+    assert clone.counters["bc_steps"] == 200 and evaluated.counters["updates"] == 0
+    for name, weights in clone.actor.state_dict().items():  # the evaluated actor is the clone
+        torch.testing.assert_close(evaluated.actor.state_dict()[name], weights, rtol=0, atol=0)
     recorded = json.loads((out / "config.json").read_text())["agent_config"]  # the agent's, as set from the env
     assert recorded == json.loads(json.dumps(dataclasses.asdict(SACAgent.load(out / "agent.pt").cfg)))
 
