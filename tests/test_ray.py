@@ -158,9 +158,10 @@ def start_node(args: list[str], env: dict) -> tuple[subprocess.Popen, list[str]]
 def test_a_head_and_a_worker_with_a_token_collect_what_a_local_run_collects(tmp_path, clean):
     """docs/design.md's recipe on one machine: a token file (mode 600) named by RAY_AUTH_TOKEN_PATH on
     the head, the worker and the driver; the head has no CPUs, so both episode actors run on the worker
-    node. A driver holding another token is refused with Ray's AuthenticationError."""
+    node. A driver holding another token (RAY_AUTH_TOKEN, which comes before the file) is refused with Ray's
+    AuthenticationError."""
     token = tmp_path / "auth_token"
-    token.write_text(secrets.token_hex(32))
+    token.write_text(secrets.token_hex(32) + "\n")  # as the recipe's print() writes it
     token.chmod(0o600)
     env = {k: v for k, v in os.environ.items() if k != "RAY_AUTH_TOKEN"} | {"RAY_AUTH_TOKEN_PATH": str(token)}
     ip, port = ray.util.get_node_ip_address(), free_port()

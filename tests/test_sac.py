@@ -172,19 +172,26 @@ REST = np.array([0.02, -0.01], dtype=np.float32)
 """The rest point of a biased expert, normalised (2.6 px, -1.3 px)."""
 
 
-def biased_bc_agent(**config) -> SACAgent:
-    """An actor cloned from a = clip(3 (e - REST)): it servoes to REST instead of the goal."""
+@pytest.fixture(scope="module")
+def biased_clone() -> dict:
+    """The state of an actor cloned from a = clip(3 (e - REST)): it servoes to REST instead of the goal.
+    Cloned once for the module (BC reads neither the goal-rest nor the prior weight)."""
     obs = np.random.default_rng(0).uniform(-0.2, 0.2, (4096, 5)).astype(np.float32)
     action = np.clip(3.0 * (obs[:, :2] - REST), -1.0, 1.0)
-    agent = SACAgent(SACConfig(**{**SMALL, "bc_steps": 1500, **config}))
+    agent = SACAgent(SACConfig(**{**SMALL, "bc_steps": 1500}))
     agent.pretrain_actor(ReplayBuffer.from_arrays(obs, action, -np.ones(4096), obs, np.zeros(4096), is_demo=True))
-    return agent
+    return agent.state_dict()
 
 
-def test_rest_error_finds_the_actors_rest_point_and_the_trim_removes_it():
+def biased_bc_agent(clone: dict, **config) -> SACAgent:
+    """The biased clone with ``config`` changed: what cloning with that config gives, bit for bit."""
+    return SACAgent.from_state_dict({**clone, "config": {**clone["config"], **config}})
+
+
+def test_rest_error_finds_the_actors_rest_point_and_the_trim_removes_it(biased_clone):
     from pipeline.rl.rest_point import TrimmedPolicy, gain_at_rest, rest_error
 
-    agent = biased_bc_agent()
+    agent = biased_bc_agent(biased_clone)
     states = torch.as_tensor(np.random.default_rng(1).uniform(-0.2, 0.2, (64, 5)).astype(np.float32))
     assert np.allclose(rest_error(agent, states).numpy(), REST, atol=0.003)
     assert np.allclose(gain_at_rest(agent, states).mean(0).numpy(), 3.0 * np.eye(2), atol=0.5)  # the expert's gain
@@ -196,28 +203,28 @@ def test_rest_error_finds_the_actors_rest_point_and_the_trim_removes_it():
     assert np.abs(trimmed).max() < 0.005  # stops there
 
 
-def test_goal_rest_term_pulls_the_rest_point_to_the_goal():
+def test_goal_rest_term_pulls_the_rest_point_to_the_goal(biased_clone):
     from pipeline.rl.rest_point import rest_error
 
     states = torch.as_tensor(np.random.default_rng(1).uniform(-0.2, 0.2, (256, 5)).astype(np.float32))
     batch = random_buffer(256).sample(256, torch.Generator().manual_seed(0))
     drift = {}
     for weight in (0.0, 10.0):
-        agent = biased_bc_agent(goal_rest_weight=weight)
+        agent = biased_bc_agent(biased_clone, goal_rest_weight=weight)
         for _ in range(100):
             agent._step(agent.actor_opt, agent.actor_loss(batch)[0])
         drift[weight] = float(torch.linalg.norm(rest_error(agent, states), dim=-1).median())
     assert drift[10.0] < 0.3 * np.linalg.norm(REST) and drift[10.0] < 0.5 * drift[0.0]
 
 
-def test_prior_term_keeps_the_actor_near_the_clone_on_online_states():
+def test_prior_term_keeps_the_actor_near_the_clone_on_online_states(biased_clone):
     """A random critic pulls the fine-tuned actor anywhere on online states; the prior term holds it
     near the BC actor there."""
     states = torch.as_tensor(np.random.default_rng(1).uniform(-0.2, 0.2, (256, 5)).astype(np.float32))
     batch = random_buffer(256).sample(256, torch.Generator().manual_seed(0))
     drift = {}
     for weight in (0.0, 10.0):
-        agent = biased_bc_agent(prior_weight=weight)
+        agent = biased_bc_agent(biased_clone, prior_weight=weight)
         agent.keep_prior()
         for _ in range(100):
             agent._step(agent.actor_opt, agent.actor_loss(batch)[0])
