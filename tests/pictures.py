@@ -17,6 +17,8 @@ def read_png(path: Path) -> np.ndarray:
     return image[..., ::-1]
 
 
-def figure_shape(width_in: float, height_in: float, dpi: int = 110) -> tuple[int, int, int]:
-    """The (H, W, 3) shape of a matplotlib figure of that size saved at ``dpi`` (``pipeline.viz._saved``)."""
-    return round(height_in * dpi), round(width_in * dpi), 3
+def is_figure(image: np.ndarray, width_in: float, height_in: float, dpi: int = 110) -> bool:
+    """``image`` is a matplotlib figure of that size saved at ``dpi`` (``pipeline.viz._saved``): its pixel
+    size to within the one pixel matplotlib's rounding may take off."""
+    height, width, channels = image.shape
+    return channels == 3 and abs(height - height_in * dpi) <= 1 and abs(width - width_in * dpi) <= 1

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from pictures import figure_shape, read_png
+from pictures import is_figure, read_png
 
 from pipeline.perception.goal_registration import GoalRegistration
 
@@ -66,7 +66,7 @@ def test_the_registration_curve_shows_the_goal_window_that_matches_the_wrist_win
     assert registration.curve(torch.from_numpy(view), registration.prepare(torch.from_numpy(goal[None]))[0],
                               torch.tensor((3.0, 100.0)), torch.tensor(goal_centre)) is None  # at the border
     picture = read_png(save_registration_views(tmp_path / "views.png", [("+1 cm", curve, float(np.log(1.2)))]))
-    assert picture.shape == figure_shape(10, 2.6)  # one view: its three windows and its curve in one row
+    assert is_figure(picture, 10, 2.6)  # one view: its three windows and its curve in one row
     assert picture.std() > 10
 
 
@@ -134,10 +134,10 @@ def test_benchmark_scale_prints_both_sources_and_draws_the_plot(tmp_path):
     assert set(results["sources"]) == {"matcher", "goal_registration"}
     registration = results["sources"]["goal_registration"]
     assert registration["median_abs_error"] < 0.02 and set(registration["by_offset_cm"]) == {"-1.0", "+0.0", "+1.0"}
-    assert read_png(tmp_path / "e_s_vs_height.png").shape == figure_shape(6, 4, dpi=120)
+    assert is_figure(read_png(tmp_path / "e_s_vs_height.png"), 6, 4, dpi=120)
     assert json.loads((tmp_path / "config.json").read_text())["offsets_cm"] == [-1.0, 0.0, 1.0]
     views = read_png(tmp_path / "registration_views.png")
-    assert views.shape == figure_shape(10, 2.6 * 3)  # -1, 0 and +1 cm: one row each
+    assert is_figure(views, 10, 2.6 * 3)  # -1, 0 and +1 cm: one row each
 
 
 def test_demos_of_a_three_axis_variant_record_their_scale_source_and_old_ones_are_refused(tmp_path):
@@ -369,16 +369,19 @@ def test_evaluate_draws_what_the_registration_compared_on_three_axis_variants_on
                    "--threads", "1", "--out", str(tmp_path / "realistic")])
     realistic = tmp_path / "realistic"
     registration = read_png(realistic / "registration_ibvs.png")  # first, first relocalised (if any), last step
-    assert registration.shape[1:] == figure_shape(10, 2.6)[1:] and registration.shape[0] // 286 in (2, 3)
-    failed = read_png(realistic / "failed_ibvs_1000118.png")  # the template, 6 frames and a relocalised one if any
-    assert failed.shape[0] == 286 and failed.shape[1] % 253 == 0 and failed.shape[1] // 253 in (7, 8)
+    assert any(is_figure(registration, 10, 2.6 * n) for n in (2, 3))
+    failed = read_png(realistic / "failed_ibvs_1000118.png")  # the template, 6 frames, a relocalised one if any
+    assert any(is_figure(failed, 2.3 * n, 2.6) for n in (7, 8))
     explained = read_png(realistic / "explained_ibvs_1000118.png")  # the first lost step (step 0) and the last
-    assert explained.shape == figure_shape(7.2, 3.3 * 2, dpi=90)
+    assert is_figure(explained, 7.2, 3.3 * 2, dpi=90)
     # default held-out 1,000,013: IBVS fails (a look-alike), the expert after it does not
     evaluate.main(["--controllers", "ibvs", "expert", "--episodes", "1", "--seed-offset", "1000013", "--threads", "1",
                    "--out", str(tmp_path / "default")])
     drawn = {path.name for path in (tmp_path / "default").glob("*.png")}
     assert {"strip_ibvs.png", "strip_expert.png", "failed_ibvs_1000013.png", "explained_ibvs_1000013.png"} <= drawn
+    # servo strips: the template and 6 frames, a failure's with its first lost step if that is not among them
+    for strip, panels in (("strip_ibvs.png", (7,)), ("strip_expert.png", (7,)), ("failed_ibvs_1000013.png", (7, 8))):
+        assert any(is_figure(read_png(tmp_path / "default" / strip), 2.3 * n, 2.6) for n in panels), strip
     assert not any(name.startswith("registration_") for name in drawn)  # a 2-axis state registers nothing
     assert not any(name.startswith("explained_expert") for name in drawn)  # and the expert did not fail
 

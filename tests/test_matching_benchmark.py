@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 import torch
 
+from pictures import is_figure, read_png
+
 from pipeline.matching_benchmark import (MISS_CAUSES, Frames, hits_of, render_frames, run_method, subsets,
                                          target_component, zoom_frames)
 from pipeline.perception import PRESETS, MatcherConfig, make_matcher
@@ -279,7 +281,8 @@ def test_the_pairs_benchmark_explains_each_hierarchical_method_on_its_pairs(tmp_
                     "--out", str(tmp_path / "out")], capture_output=True, text=True, check=True)
     iou = json.loads((tmp_path / "out" / "results.json").read_text())["methods"]["scale"]["iou"]
     assert iou[0] > 0.5 >= iou[1]
-    assert (tmp_path / "out" / "explained_scale.png").stat().st_size > 0
+    explained = read_png(tmp_path / "out" / "explained_scale.png")
+    assert is_figure(explained, 7.2, 3.3 * 2, dpi=90)  # the hit and the miss, one row each
     assert not (tmp_path / "out" / "explained_pixel_ncc.png").exists()
     wrong = subprocess.run([sys.executable, str(script), "--pairs", str(pairs), "--methods", "scale",
                             "--tap-weights", "1", "2", "--out", str(tmp_path / "wrong")], capture_output=True, text=True)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pictures import figure_shape, read_png
+from pictures import is_figure, read_png
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
@@ -61,7 +61,7 @@ def test_the_demo_s_report_holds_the_evaluation_it_ran(tiny_demo):
     for link in links:
         image = read_png(tiny_demo / link)
         # a strip: the template and 6 frames of 2.3 x 2.6 in; a training plot: 5 x 3.2 in
-        assert image.shape == (figure_shape(2.3 * 7, 2.6) if link.startswith("eval/strip_") else figure_shape(5, 3.2))
+        assert is_figure(image, 2.3 * 7, 2.6) if link.startswith("eval/strip_") else is_figure(image, 5, 3.2), link
         assert image.std() > 10, f"{link} is blank"
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from pictures import figure_shape, read_png
+from pictures import is_figure, read_png
 
 REPO = Path(__file__).resolve().parents[1]
 CHEAP = {"servo_strip.py"}
@@ -97,5 +97,5 @@ def test_cheap_commands_run_as_written(words, tmp_path):
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     strip = read_png(Path(summary["strip"]))
-    assert summary["success"] and strip.shape[0] == figure_shape(1, 2.6)[0] and strip.shape[1] % round(2.3 * 110) == 0
+    assert summary["success"] and is_figure(strip, 2.3 * 7, 2.6)  # the template and 6 frames spread over the episode
     assert "Traceback" not in result.stderr and "Svt[info]" not in result.stderr

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from pictures import figure_shape, read_png
+from pictures import is_figure, read_png
 
 from pipeline.rollout import proportional_policy, run_episode, run_episodes, summarize
 from pipeline.servo_env import CPUProcessVectorEnv, make_servo_env
@@ -81,4 +81,4 @@ def test_episode_trace_aligns_each_state_with_the_action_taken_on_it(single, tmp
     wandering = run_episode(single, lambda obs: torch.rand(1, 2) * 2 - 1, 6, max_steps=8)
     assert np.abs(ibvs_actions(wandering, 7.0) - np.stack(wandering.actions)).max() > 0.1
     picture = read_png(save_action_picture(tmp_path / "actions.png", "random", [wandering, ibvs], 7.0))
-    assert picture.shape == figure_shape(7, 1.7 * 3 + 0.6) and picture.std() > 10  # v_x, v_y and the pixel error
+    assert is_figure(picture, 7, 1.7 * 3 + 0.6) and picture.std() > 10  # v_x, v_y and the pixel error

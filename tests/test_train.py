@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from pictures import figure_shape, read_png
+from pictures import is_figure, read_png
 
 from pipeline.perception import PRESETS
 
@@ -48,11 +48,14 @@ def test_tiny_warm_start_run_writes_logs_plots_and_resumes(tmp_path, demos):
     first = train(tiny(out, demos, 1))
     assert first["online_episodes"] == 1 and "eval_success_rate" in first
     for name in ("return_vs_episodes.png", "alpha_loss_vs_episodes.png", "success_vs_episodes.png"):
-        assert read_png(out / name).shape == figure_shape(5, 3.2), name
-    assert read_png(out / "actions_final_eval.png").shape == figure_shape(7, 1.7 * 3 + 0.6)  # x, y and the error
+        assert is_figure(read_png(out / name), 5, 3.2), name
+    assert is_figure(read_png(out / "actions_final_eval.png"), 7, 1.7 * 3 + 0.6)  # x, y and the error
     failed = json.loads((out / "final_eval.json").read_text())["eval_failed_seeds"]
     assert failed == ([] if first["eval_success_rate"] == 1 else [EVAL_SEED_OFFSET])
     assert (out / f"failed_final_eval_{EVAL_SEED_OFFSET}.png").is_file() == bool(failed)  # drawn from its re-run
+    if failed:  # a servo strip: the template, 6 frames and the first lost step if that is not among them
+        strip = read_png(out / f"failed_final_eval_{EVAL_SEED_OFFSET}.png")
+        assert is_figure(strip, 2.3 * 7, 2.6) or is_figure(strip, 2.3 * 8, 2.6)
     episode_rows = rows(out / "train_episodes.csv")
     assert len(episode_rows) == 1 and [int(r["online_episodes"]) for r in rows(out / "eval.csv")] == [0, 1]
     warmstart = json.loads((out / "final_eval.json").read_text())["warmstart"]

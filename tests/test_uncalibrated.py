@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from pictures import figure_shape, read_png
+from pictures import is_figure, read_png
 
 from pipeline.data.collect import PROBE_ACTION, DartExpert
 from pipeline.expert import MinkExpert
@@ -255,7 +255,7 @@ def test_episodes_are_binned_by_abs_psi_with_wilson_intervals(tmp_path):
     assert 0.59 < low < 0.60 and 0.98 < high < 0.99
     assert "150-180" in by_psi_table({"ibvs": rows})
     plot = read_png(save_psi_plot(tmp_path / "by_psi.png", {"ibvs": rows}))
-    assert plot.shape == figure_shape(10, 3.8, dpi=120) and plot.std() > 10  # success and steps side by side
+    assert is_figure(plot, 10, 3.8, dpi=120) and plot.std() > 10  # success and steps side by side
     with pytest.raises(ValueError, match="uncalibrated"):
         by_psi([Episode(seed=0)])
 
