@@ -6,8 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from pictures import is_figure, read_png
-
 from pipeline.data.collect import PROBE_ACTION, DartExpert
 from pipeline.expert import MinkExpert
 from pipeline.perception.base import TemplateMatcher
@@ -20,6 +18,8 @@ from pipeline.servo_state import ServoStateWrapper, current_step_state
 from tasks import ENV_ID
 from tasks.ur5e import CAMERA_MOUNT_LINK, CAMERA_OPTICAL_LINK, OPTICAL_TO_CAMERA_LINK
 from tasks.visual_servo import mount_rotation
+
+from pictures import is_figure, read_png
 
 
 @pytest.fixture(scope="module")
