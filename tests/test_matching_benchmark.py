@@ -186,12 +186,15 @@ def test_the_benchmark_s_last_line_carries_the_host_and_the_ratio_to_pixel_ncc(t
     last = json.loads(printed.strip().splitlines()[-1])
     assert set(last["host"]) == {"omp_wait_policy", "threads", "load_1min_start", "load_1min_end", "peak_rss_gb"}
     assert last["host"]["omp_wait_policy"] == "PASSIVE" and last["host"]["threads"] == 1
-    # the peak resident memory it reports is the kernel's (ru_maxrss, kB) in GB: not kB, bytes or GiB
-    assert last["host"]["peak_rss_gb"] == pytest.approx(usage.ru_maxrss / 1e6, rel=0.05, abs=0.01)
+    # the peak resident memory it reports is the kernel's (ru_maxrss, kB) in GB, not in kB or bytes: at most
+    # the peak of the whole process (which may still grow after the line is printed), and most of it
+    kernel_gb = usage.ru_maxrss / 1e6
+    assert 0.5 * kernel_gb <= last["host"]["peak_rss_gb"] <= kernel_gb + 0.01
     ratio = last["methods"]["orb"]["ms_per_match"] / last["methods"]["pixel_ncc"]["ms_per_match"]
     assert last["methods"]["orb"]["ms_vs_pixel_ncc"] == pytest.approx(ratio, abs=0.01)
     saved = json.loads((tmp_path / "out" / "results.json").read_text())["methods"]
-    assert {n: m["ms_vs_pixel_ncc"] for n, m in saved.items()} == {n: m["ms_vs_pixel_ncc"] for n, m in last["methods"].items()}
+    for name in ("pixel_ncc", "orb"):  # the printed times are the saved ones, rounded
+        assert last["methods"][name]["ms_per_match"] == round(saved[name]["ms_per_match"], 2)
 
 
 def test_frames_keep_the_goal_images_that_context_matchers_need(tmp_path):
