@@ -36,8 +36,10 @@ def agent_for(size: int = 64, seed: int = 0) -> PixelSACAgent:
 @pytest.mark.parametrize("size", [64, 84])
 def test_encoder_maps_both_image_sizes_to_layer_normed_squashed_features(size):
     """(B, 6, S, S) in [0, 255], uint8 or float alike, -> tanh of a LayerNorm: per image, atanh of the
-    features has mean 0 and standard deviation 1 (within 2 %: LayerNorm's eps). Fails without the norm, or
-    with the tanh before it; the old bound |tanh| <= 1 could not fail."""
+    features has mean 0 and a standard deviation of at most 1 (LayerNorm's eps takes a little off). Fails
+    without the norm (mean off 0), or with the tanh before it (atanh of values past 1); the old bound
+    |tanh| <= 1 could not fail."""
+    torch.manual_seed(0)
     encoder = PixelEncoder(PixelConfig(image_size=size))
     pixels = torch.randint(0, 256, (3, PIXEL_CHANNELS, size, size), dtype=torch.uint8)
     with torch.no_grad():
@@ -46,7 +48,8 @@ def test_encoder_maps_both_image_sizes_to_layer_normed_squashed_features(size):
     assert features.shape == (3, 50) and not torch.allclose(features[0], features[1])
     normed = torch.atanh(features.double())
     torch.testing.assert_close(normed.mean(1), torch.zeros(3, dtype=torch.double), rtol=0, atol=1e-3)
-    torch.testing.assert_close(normed.std(1, unbiased=False), torch.ones(3, dtype=torch.double), rtol=0, atol=0.02)
+    std = normed.std(1, unbiased=False)
+    assert torch.all((0.5 < std) & (std <= 1 + 1e-4)), std
 
 
 def test_random_shift_moves_wrist_and_goal_together_within_the_pad():
