@@ -20,6 +20,8 @@ from tasks import ENV_ID
 from tasks.ur5e import CAMERA_MOUNT_LINK, CAMERA_OPTICAL_LINK, OPTICAL_TO_CAMERA_LINK
 from tasks.visual_servo import mount_rotation
 
+from pictures import is_figure, read_png
+
 
 @pytest.fixture(scope="module")
 def env():
@@ -253,7 +255,8 @@ def test_episodes_are_binned_by_abs_psi_with_wilson_intervals(tmp_path):
     low, high = wilson_interval(9, 10)
     assert 0.59 < low < 0.60 and 0.98 < high < 0.99
     assert "150-180" in by_psi_table({"ibvs": rows})
-    assert save_psi_plot(tmp_path / "by_psi.png", {"ibvs": rows}).stat().st_size > 1000
+    plot = read_png(save_psi_plot(tmp_path / "by_psi.png", {"ibvs": rows}))
+    assert is_figure(plot, 10, 3.8, dpi=120) and plot.std() > 10  # success and steps side by side
     with pytest.raises(ValueError, match="uncalibrated"):
         by_psi([Episode(seed=0)])
 
