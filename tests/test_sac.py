@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
-from pipeline.rl.sac import SACAgent, SACConfig
+from pipeline.rl.sac import EnsembleMLP, SACAgent, SACConfig, mlp
 
 # Fast networks where width does not matter; the plain SAC update (no actor warm-up, no BC term).
 SMALL = dict(hidden_dim=64, batch_size=128, actor_warmup_updates=0, bc_weight=0.0)
@@ -86,7 +87,7 @@ def test_td_target_uses_the_smaller_twin():
     state, targets = agent.generator.get_state(), []
     for _ in range(2):  # lift twin 1 by 100, then by 100 more: the min (twin 0) ignores it
         with torch.no_grad():
-            agent.critic_target.qs[1][-1].bias += 100.0
+            agent.critic_target.qs.biases[-1][1] += 100.0
         agent.generator.set_state(state)
         targets.append(agent.td_target(batch))
     assert torch.allclose(targets[0], targets[1])
@@ -99,6 +100,55 @@ def test_critic_loss_falls_on_a_fixed_batch():
     for _ in range(50):
         agent.update(fixed)
     assert agent.critic_loss(fixed.batch).item() < 0.5 * before
+
+
+def test_batched_twin_critics_equal_two_separate_critics():
+    """Q values, TD loss and gradients of the stacked ensemble equal those of two plain MLPs with the same
+    weights, the loss written out here as the sum over the twins of the mean squared TD error."""
+    torch.manual_seed(0)
+    agent = SACAgent(SACConfig(**SMALL))
+    members = [mlp(7, 1, 64, layer_norm=True) for _ in range(2)]
+    agent.critic.qs = EnsembleMLP(members)
+    batch = random_buffer(128).sample(128, torch.Generator().manual_seed(0))
+    state = agent.generator.get_state()
+    target = agent.td_target(batch)
+    agent.generator.set_state(state)
+    x = torch.cat([batch.obs, batch.action], -1)
+    q = torch.stack([member(x).squeeze(-1) for member in members])
+    assert torch.allclose(agent.critic(batch.obs, batch.action), q, atol=1e-6)
+    reference = sum(((q_k - target) ** 2).mean() for q_k in q)
+    loss = agent.critic_loss(batch)
+    assert torch.allclose(loss, reference, rtol=1e-6)
+    reference.backward()
+    loss.backward()
+    ensemble = agent.critic.qs
+    for (name, param), source in zip(ensemble.named_parameters(), ensemble.sources):
+        for k, member in enumerate(members):
+            grad = dict(member.named_parameters())[source].grad
+            assert torch.allclose(param.grad[k].reshape(grad.shape), grad, atol=1e-6), (name, k)
+
+
+def test_a_checkpoint_with_separate_critics_loads_into_the_ensemble(tmp_path):
+    """Older checkpoints hold the twins as two ``nn.Sequential`` (keys ``qs.0.*``, ``qs.1.*``) and an Adam
+    over their 20 tensors: they load with the same Q values and the Adam moments stacked in place."""
+    torch.manual_seed(0)
+    agent = SACAgent(SACConfig(**SMALL))
+    members = [mlp(7, 1, 64, layer_norm=True) for _ in range(2)]
+    old_opt = torch.optim.Adam([p for m in members for p in m.parameters()], lr=3e-4)
+    x = torch.randn(32, 7)
+    sum(m(x).pow(2).mean() for m in members).backward()
+    old_opt.step()
+    separate = {f"qs.{k}.{name}": p.detach() for k, m in enumerate(members) for name, p in m.state_dict().items()}
+    state = agent.state_dict() | {"critic": separate, "critic_target": separate, "critic_opt": old_opt.state_dict()}
+    torch.save(state, tmp_path / "old.pt")
+    loaded = SACAgent.load(tmp_path / "old.pt")
+    q = torch.stack([m(x).squeeze(-1) for m in members])
+    assert torch.allclose(loaded.critic(x[:, :5], x[:, 5:]), q, atol=1e-6)
+    assert torch.allclose(loaded.critic_target(x[:, :5], x[:, 5:]), q, atol=1e-6)
+    first_weight = loaded.critic.qs.weights[0]
+    for k, member in enumerate(members):
+        assert torch.equal(loaded.critic_opt.state[first_weight]["exp_avg"][k], old_opt.state[member[0].weight]["exp_avg"])
+    loaded.update(random_buffer(256))  # and it trains on
 
 
 def test_target_critics_follow_by_polyak_averaging():

@@ -143,22 +143,100 @@ class Actor(nn.Module):
         return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
 
 
+def stacked(tensors: list[Tensor], shape: tuple[int, ...]) -> nn.Parameter:
+    """The tensors stacked along a new first dim, reshaped to ``shape``, as a new parameter."""
+    return nn.Parameter(torch.stack([t.detach() for t in tensors]).reshape(shape))
+
+
+class EnsembleMLP(nn.Module):
+    """``len(members)`` MLPs of ``mlp``'s shape (with LayerNorm) evaluated together: each linear layer
+    is one batched matrix product (``torch.baddbmm``) over the members' stacked weights, (members,
+    out, in) as ``nn.Linear`` keeps them. Built from the members themselves, so a seed gives the same
+    networks as separate modules."""
+
+    def __init__(self, members: list[nn.Sequential]):
+        super().__init__()
+        first, n = members[0], len(members)
+        linear = [i for i, m in enumerate(first) if isinstance(m, nn.Linear)]
+        norm = [i for i, m in enumerate(first) if isinstance(m, nn.LayerNorm)]
+        groups = {"weights": [f"{i}.weight" for i in linear], "biases": [f"{i}.bias" for i in linear],
+                  "norm_weights": [f"{i}.weight" for i in norm], "norm_biases": [f"{i}.bias" for i in norm]}
+        self.sources = [name for names in groups.values() for name in names]
+        """Per parameter of this module, in ``parameters()`` order: the member parameter it stacks."""
+        params = [dict(member.named_parameters()) for member in members]
+        for group, names in groups.items():
+            setattr(self, group, nn.ParameterList(
+                nn.Parameter(torch.stack([p[name].detach() for p in params]).reshape(n, *ensemble_shape(group, params[0][name])))
+                for name in names))
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(B, in) -> (members, B, out)."""
+        h = x.expand(len(self.weights[0]), *x.shape)
+        for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(bias, h, weight.transpose(1, 2))
+            if i < len(self.norm_weights):  # LayerNorm per member: its fused affine kernel beats norm + addcmul
+                h = torch.stack([F.layer_norm(member, member.shape[-1:], w, b)
+                                 for member, w, b in zip(h, self.norm_weights[i], self.norm_biases[i])]).relu_()
+        return h
+
+
+def ensemble_shape(group: str, member_param: Tensor) -> tuple[int, ...]:
+    """Shape per member of an ``EnsembleMLP`` parameter: weights as they are, biases (1, out) to
+    broadcast over the batch, norm parameters (features,)."""
+    return (1, -1) if group == "biases" else tuple(member_param.shape)
+
+
 class TwinCritic(nn.Module):
     def __init__(self, cfg: SACConfig):
         super().__init__()
         self.features, in_dim = input_features(cfg)
-        self.qs = nn.ModuleList(mlp(in_dim + cfg.action_dim, 1, cfg.hidden_dim, layer_norm=True) for _ in range(2))
+        self.qs = EnsembleMLP([mlp(in_dim + cfg.action_dim, 1, cfg.hidden_dim, layer_norm=True) for _ in range(2)])
 
     def forward(self, obs: Tensor, action: Tensor) -> Tensor:
         """(2, B) Q-values."""
-        x = torch.cat([self.features(obs), action], dim=-1)
-        return torch.stack([q(x).squeeze(-1) for q in self.qs])
+        return self.qs(torch.cat([self.features(obs), action], dim=-1)).squeeze(-1)
+
+
+def from_separate_critics(state: dict) -> dict:
+    """An agent ``state_dict`` of the older layout, twin critics as two ``nn.Sequential`` (keys
+    ``qs.0.*``, ``qs.1.*``), in ``EnsembleMLP``'s: critic and target weights and the critic optimiser's
+    Adam moments stacked member by member (parameters after the critics', e.g. the pixel encoder's,
+    keep their order), every optimiser on the fused kernel."""
+    cfg = SACConfig(**state["config"])
+    member = mlp(input_features(cfg)[1] + cfg.action_dim, 1, cfg.hidden_dim, layer_norm=True)
+    names = [name for name, _ in member.named_parameters()]
+    ensemble = EnsembleMLP([member, member])
+    shapes = [(f"qs.{name}", p.shape) for name, p in ensemble.named_parameters()]
+    sources = [[k * len(names) + names.index(source) for k in range(2)] for source in ensemble.sources]
+    state = dict(state)
+    for key in ("critic", "critic_target"):
+        old = state[key]
+        state[key] = {k: v for k, v in old.items() if not k.startswith("qs.")} | {
+            new: torch.stack([old[f"qs.{k}.{source}"] for k in range(2)]).reshape(shape)
+            for (new, shape), source in zip(shapes, ensemble.sources)}
+    opt = state["critic_opt"]
+    moments = {j: {name: value if name == "step" else torch.stack([opt["state"][i][name] for i in pair]).reshape(shape)
+                   for name, value in opt["state"][pair[0]].items()}
+               for j, ((_, shape), pair) in enumerate(zip(shapes, sources)) if pair[0] in opt["state"]}
+    moments |= {i - len(names): value for i, value in opt["state"].items() if i >= 2 * len(names)}
+    n_params = sum(len(group["params"]) for group in opt["param_groups"]) - len(names)
+    state["critic_opt"] = {"state": moments, "param_groups": [opt["param_groups"][0] | {"params": list(range(n_params))}]}
+    for key in ("actor_opt", "critic_opt", "alpha_opt"):
+        state[key] = state[key] | {"param_groups": [group | {"fused": True} for group in state[key]["param_groups"]]}
+    return state
+
+
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam with its fused kernel (one C++ call per step for all parameters instead of a Python
+    loop over them; the same update to float rounding)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
 
 
 def sample_tanh_gaussian(mean: Tensor, log_std: Tensor, generator: torch.Generator) -> tuple[Tensor, Tensor]:
     """Reparameterised action tanh(u), u ~ N(mean, std), and its log-density (B,)."""
-    u = mean + log_std.exp() * torch.randn(mean.shape, generator=generator)
-    gaussian = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+    noise = torch.randn(mean.shape, generator=generator)
+    u = torch.addcmul(mean, log_std.exp(), noise)
+    gaussian = -0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi)
     log_det_tanh = 2 * (math.log(2) - u - F.softplus(-2 * u))  # log(1 - tanh(u)^2), stable
     return torch.tanh(u), (gaussian - log_det_tanh).sum(-1)
 
@@ -176,9 +254,10 @@ class SACAgent:
         self.target_entropy = -cfg.action_dim if cfg.target_entropy is None else cfg.target_entropy
         # Per-dimension log-std of a Gaussian whose entropy is the target entropy (BC's std target).
         self.bc_log_std = self.target_entropy / cfg.action_dim - 0.5 * math.log(2 * math.pi * math.e)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+        self.actor_opt = adam(self.actor.parameters(), cfg.lr)
+        self.critic_opt = adam(self.critic.parameters(), cfg.lr)
+        self.alpha_opt = adam([self.log_alpha], cfg.lr)
+        self._polyak_pairs = (list(self.critic_target.parameters()), list(self.critic.parameters()))
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.counters = {"bc_steps": 0, "critic_pretrain_steps": 0, "updates": 0, "critic_updates": 0}
         self.rotated_pairs = image_error_pairs(cfg.error_dims, cfg.action_dim) if cfg.mount_rotation_augment else None
@@ -213,13 +292,13 @@ class SACAgent:
         """r + gamma * (1 - terminated) * (min_i Q'_i(s', a') - alpha * log pi(a'|s')), a' ~ pi(s'),
         r = the batch's (env) reward."""
         next_action, next_log_prob = sample_tanh_gaussian(*self.actor(batch.next_obs), self.generator)
-        soft_value = self.critic_target(batch.next_obs, next_action).min(0).values - self.alpha * next_log_prob
-        return batch.reward + self.cfg.gamma * (1.0 - batch.terminated) * soft_value
+        soft_value = self.critic_target(batch.next_obs, next_action).amin(0) - self.log_alpha.exp() * next_log_prob
+        return torch.addcmul(batch.reward, 1.0 - batch.terminated, soft_value, value=self.cfg.gamma)
 
     def critic_loss(self, batch: Batch) -> Tensor:
         """Sum over the twin critics of the mean squared TD error."""
-        return F.mse_loss(self.critic(batch.obs, batch.action), self.td_target(batch).expand(2, -1),
-                          reduction="none").mean(1).sum()
+        q = self.critic(batch.obs, batch.action)
+        return F.mse_loss(q, self.td_target(batch).expand_as(q)) * len(q)
 
     def actor_input(self, obs: Tensor) -> Tensor:
         """The state the actor is trained on: ``obs`` with ``previous_action_noise`` on a(t-1)."""
@@ -273,13 +352,16 @@ class SACAgent:
         optimizer.step()
         return loss.item()
 
-    def _critic_update(self, batch: Batch) -> float:
-        loss = self._step(self.critic_opt, self.critic_loss(batch))
+    def _critic_update(self, batch: Batch) -> Tensor:
+        """One critic step and the targets' Polyak step; the loss (detached, no sync)."""
+        loss = self.critic_loss(batch)
+        self.critic_opt.zero_grad()
+        loss.backward()
+        self.critic_opt.step()
         with torch.no_grad():
-            for target, online in zip(self.critic_target.parameters(), self.critic.parameters()):
-                target.lerp_(online, self.cfg.tau)
+            torch._foreach_lerp_(*self._polyak_pairs, self.cfg.tau)
         self.counters["critic_updates"] += 1
-        return loss
+        return loss.detach()
 
     def sample(self, sampler: Sampler) -> Batch:
         """One training batch from ``sampler`` (rotation augmented with ``mount_rotation_augment``)."""
@@ -294,11 +376,15 @@ class SACAgent:
         for _ in range(self.cfg.utd_ratio):
             batch = self.sample(sampler)
             critic_loss = self._critic_update(batch)
-        info = {"critic_loss": critic_loss}
+        info = {"critic_loss": critic_loss.item()}
         self.counters["updates"] += 1
         if self.counters["updates"] <= self.cfg.actor_warmup_updates:
             return info
-        actor_loss, log_prob = self.actor_loss(batch)
+        self.critic.requires_grad_(False)  # the actor's step needs dQ/da, not the critics' weight gradients
+        try:
+            actor_loss, log_prob = self.actor_loss(batch)
+        finally:
+            self.critic.requires_grad_(True)
         info |= {"actor_loss": self._step(self.actor_opt, actor_loss), "entropy": -log_prob.mean().item()}
         if self.cfg.autotune_alpha:
             info["alpha_loss"] = self._step(self.alpha_opt, self.alpha_loss(log_prob))
@@ -308,7 +394,7 @@ class SACAgent:
     def pretrain_actor(self, demos: Sampler) -> float:
         """Behaviour cloning for ``bc_steps`` steps, with its own Adam (so the fine-tuning optimiser
         starts without BC-scaled moments). Returns the final BC loss."""
-        optimizer = torch.optim.Adam(self.actor.parameters(), lr=self.cfg.lr)
+        optimizer = adam(self.actor.parameters(), self.cfg.lr)
         for _ in range(self.cfg.bc_steps):
             batch = self.sample(demos)
             loss = self._step(optimizer, self.bc_loss(batch.obs, batch.action))
@@ -321,7 +407,7 @@ class SACAgent:
         for _ in range(self.cfg.critic_pretrain_steps):
             loss = self._critic_update(self.sample(demos))
             self.counters["critic_pretrain_steps"] += 1
-        return loss
+        return loss.item()
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:
@@ -336,6 +422,8 @@ class SACAgent:
     @classmethod
     def from_state_dict(cls, state: dict, **init_kwargs) -> "SACAgent":
         """The agent of ``state_dict``; ``init_kwargs`` go to the constructor of a subclass."""
+        if "qs.0.0.weight" in state["critic"]:  # saved before the twin critics were one ensemble
+            state = from_separate_critics(state)
         agent = cls(SACConfig(**state["config"]), **init_kwargs)
         for name in ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt"):
             getattr(agent, name).load_state_dict(state[name])
