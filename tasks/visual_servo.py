@@ -337,6 +337,28 @@ class UR5eVisualServoEnv(BaseEnv):
         return CameraConfig("overview", pose=pose, width=512, height=512, fov=np.deg2rad(55), near=0.01, far=5)
 
     # ------------------------------------------------------------------ scene
+    def _clear(self):
+        """ManiSkill's teardown of the last scene (``BaseEnv._clear``) without its forced full
+        ``gc.collect()``: that walked every Python object of the process (~450k with torch, lerobot
+        and the matcher loaded) at every reset, 0.2-0.6 s per episode on a 2-core CPU, to free the old
+        scene's reference cycles (ManiSkill's actor structs and the scene point at each other). The
+        old SAPIEN sub-scenes are cleared and dropped here instead, so their physics and render
+        resources go at once; the cycles left hold Python objects only, which the automatic
+        collector frees. The GPU backend keeps ManiSkill's teardown (GPU memory goes at the collect)."""
+        if self.backend.sim_backend != "physx_cpu":
+            return super()._clear()
+        old = self.scene
+        self._close_viewer()
+        self.agent = None
+        self._sensors = dict()
+        self._human_render_cameras = dict()
+        self.scene = None
+        self._hidden_objects = []
+        if old is not None:
+            for sub_scene in old.sub_scenes:
+                sub_scene.clear()
+            old.sub_scenes = []
+
     def _load_agent(self, options: dict):
         super()._load_agent(options, sapien.Pose())
 

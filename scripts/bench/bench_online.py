@@ -150,15 +150,33 @@ def with_stock_teardown(env):
     return env
 
 
+def timed_teardown(env, seconds: list[float]):
+    """``env`` whose task appends the seconds of each scene teardown (``_clear``) to ``seconds``."""
+    task = env.unwrapped
+    clear = task._clear
+
+    def timed():
+        t0 = time.perf_counter()
+        clear()
+        seconds.append(time.perf_counter() - t0)
+    task._clear = timed
+    return env
+
+
 def bench_reset(args) -> dict:
-    envs = dict(old=with_stock_teardown(make_servo_env("paper")), new=make_servo_env("paper"))
+    teardown = dict(old=[], new=[])
+    envs = dict(old=timed_teardown(with_stock_teardown(make_servo_env("paper")), teardown["old"]),
+                new=timed_teardown(make_servo_env("paper"), teardown["new"]))
     seeds = iter(range(10_000, 10_000 + 2 * args.resets + 4))
     calls = {name: (lambda e=env: e.reset(seed=next(seeds))) for name, env in envs.items()}
     paired_ms(calls, 2)
+    for samples in teardown.values():
+        samples.clear()
     ms = paired_ms(calls, args.resets)
+    teardown_ms = {name: round(1e3 * float(np.median(s)), 2) for name, s in teardown.items()}
     for env in envs.values():
         env.close()
-    return dict(ms=ms, speedup=round(ms["old"] / ms["new"], 2))
+    return dict(reset_ms=ms, teardown_ms=teardown_ms, speedup=round(ms["old"] / ms["new"], 2))
 
 
 class Learner:
