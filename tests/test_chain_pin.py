@@ -4,7 +4,10 @@ episodes' losses, so that the ``make demo`` table cannot drift unnoticed.
 ``make demo``'s numbers move with anything on the chain's path (the expert, the matcher, the renderer,
 the SAC update, the order in which random numbers are drawn); each of those moves these figures too. The
 values were printed by this test's ``short_chain`` on this project's CPU renderer (Mesa lavapipe) at one
-torch thread; a legitimate change to the chain updates them in the same commit and says why."""
+torch thread; a legitimate change to the chain updates them in the same commit and says why. Last change:
+the twin critics became one stacked ensemble and Adam its fused kernel; each update agrees with the
+separate critics' to float rounding (tests/test_sac.py), which over the 300 pretraining steps and two
+closed-loop episodes moved the critic losses by 1e-4 to 1.5e-2 relative, the final error by 5e-5."""
 
 import csv
 import sys
@@ -25,9 +28,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 PINNED = dict(
     state_sum=65.12372589111328, action_sum=7.659239292144775, frames=63,
-    bc_loss=0.031874824315309525, critic_loss=0.018681347370147705,
-    episodes=[[-30.0, 0.025273264354715743, 1.3155226826667785], [-30.0, 0.21467285205920536, 1.2395216425259907]],
-    final_px=43.27689552307129,
+    bc_loss=0.031874824315309525, critic_loss=0.01868407055735588,
+    episodes=[[-30.0, 0.025090796438356242, 1.3149736285209657], [-30.0, 0.2115440630664428, 1.2393208424250284]],
+    final_px=43.27463912963867,
 )
 """Per online episode: return, mean critic loss, mean actor loss (the actor updates from the 20th)."""
 

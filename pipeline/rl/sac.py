@@ -2,7 +2,9 @@
 
 Networks: a tanh-squashed diagonal Gaussian actor (CleanRL's log-std range) and twin Q critics
 whose hidden layers carry LayerNorm (RLPD, Ball et al. 2023), each with a Polyak-averaged
-target. Temperature: learned, target entropy ``-action_dim``. One Adam learning rate for actor,
+target; the twins (and their targets) are one stacked ensemble (``EnsembleMLP``: one batched
+matrix product per layer for both), and checkpoints of the older layout, two separate MLPs,
+load through ``from_separate_critics``. Temperature: learned, target entropy ``-action_dim``. One Adam learning rate for actor,
 critics and temperature (the paper: 3e-4). All losses are the ``*_loss`` methods of ``SACAgent``;
 every hyper-parameter is a field of ``SACConfig``.
 

@@ -13,9 +13,11 @@ The loop, top to bottom (``train``):
    (``utd_ratio`` critic updates each); training episode i uses seed ``TRAIN_SEED_OFFSET + i``;
 4. every ``eval_every`` online episodes (and before the first): deterministic evaluation on
    held-out seeds, a checkpoint, CSV logs and plots; at the end a final evaluation on
-   ``final_eval_episodes`` held-out episodes: ``final_eval.json`` (with the failed seeds) and
-   ``actions_final_eval.png`` (matcher-state agents; ``evaluation.save_action_picture``: the first
-   failure's actions beside the IBVS law's), and that failure run again with its images:
+   ``final_eval_episodes`` held-out episodes, whose first ``eval_episodes`` also give the closing
+   periodic row (the same seeds and policy, so they are not run twice): ``final_eval.json`` (with
+   the failed seeds) and ``actions_final_eval.png`` (matcher-state agents;
+   ``evaluation.save_action_picture``: the first failure's actions beside the IBVS law's), and that
+   failure run again with its images:
    ``failed_final_eval_SEED.png`` and, for matchers that explain their matches,
    ``explained_final_eval_SEED.png`` (``evaluation.save_failure_pictures``).
 
@@ -47,7 +49,7 @@ from pipeline.rl.buffer import MixedSampler, ReplayBuffer
 from pipeline.rl.demos import check_demo_settings, demo_buffer
 from pipeline.rl.drq import PixelConfig, PixelSACAgent
 from pipeline.rl.sac import SACAgent, SACConfig
-from pipeline.rollout import Episode, Step, run_episodes
+from pipeline.rollout import Episode, Step, run_episodes, summarize
 from pipeline.recipes import RECIPES, demos_root
 from pipeline.servo_env import make_servo_env
 from pipeline.viz import save_training_plots
@@ -336,7 +338,7 @@ def train(cfg: TrainConfig) -> dict:
             progress.update(1)
             progress.set_postfix(ret=f"{last['return']:.0f}", success=last["success"],
                                  eval=f"{logs['evals'][-1]['success_rate']:.2f}")
-            if done % cfg.eval_every == 0 or done == cfg.online_episodes:
+            if done % cfg.eval_every == 0 and done < cfg.online_episodes:  # the last one: from the final evaluation
                 logs["evals"].append(_eval_row(eval_env, agent, done, cfg.eval_episodes))
             _save(cfg, agent, online, logs, generator)
     except KeyboardInterrupt:
@@ -349,6 +351,12 @@ def train(cfg: TrainConfig) -> dict:
         final, episodes = evaluate(eval_env, agent_policy(agent), cfg.final_eval_episodes, EVAL_SEED_OFFSET,
                                    desc="final eval")
         result |= {f"eval_{k}": v for k, v in final.items()}
+        done = len(logs["episodes"])
+        if logs["evals"][-1]["online_episodes"] != done:  # the closing periodic row: the same seeds, the same policy
+            logs["evals"].append(dict(online_episodes=done, **summarize(episodes[:cfg.eval_episodes]))
+                                 if cfg.final_eval_episodes >= cfg.eval_episodes
+                                 else _eval_row(eval_env, agent, done, cfg.eval_episodes))
+            _save(cfg, agent, online, logs, generator)
         result["eval_failed_seeds"] = [e.seed for e in episodes if not e.success]
         if episodes and episodes[0].actions:  # the matcher state's trace (the pixel env has no matcher)
             save_action_picture(cfg.out / "actions_final_eval.png", "final eval", episodes)
