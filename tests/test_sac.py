@@ -147,7 +147,8 @@ def test_a_checkpoint_with_separate_critics_loads_into_the_ensemble(tmp_path):
     assert torch.allclose(loaded.critic_target(x[:, :5], x[:, 5:]), q, atol=1e-6)
     first_weight = loaded.critic.qs.weights[0]
     for k, member in enumerate(members):
-        assert torch.equal(loaded.critic_opt.state[first_weight]["exp_avg"][k], old_opt.state[member[0].weight]["exp_avg"])
+        moment = old_opt.state[member[0].weight]["exp_avg"]
+        assert torch.equal(loaded.critic_opt.state[first_weight]["exp_avg"][k], moment)
     loaded.update(random_buffer(256))  # and it trains on
 
 

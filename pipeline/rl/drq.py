@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from pipeline.rl.buffer import Batch
-from pipeline.rl.sac import SACAgent, SACConfig, Sampler
+from pipeline.rl.sac import SACAgent, SACConfig, Sampler, adam
 
 PIXEL_CHANNELS = 6
 """Wrist RGB + goal RGB."""
@@ -114,7 +114,7 @@ class PixelSACAgent(SACAgent):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
             self.encoder = PixelEncoder(pixels)
-        self.critic_opt = torch.optim.Adam([*self.critic.parameters(), *self.encoder.parameters()], lr=cfg.lr)
+        self.critic_opt = adam([*self.critic.parameters(), *self.encoder.parameters()], cfg.lr)
 
     def features(self, pixels: Tensor, state: Tensor, augment: bool) -> Tensor:
         """(B, obs_dim) actor/critic input: encoder features (shifted pixels with ``augment``), then the state."""

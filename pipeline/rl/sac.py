@@ -4,8 +4,9 @@ Networks: a tanh-squashed diagonal Gaussian actor (CleanRL's log-std range) and 
 whose hidden layers carry LayerNorm (RLPD, Ball et al. 2023), each with a Polyak-averaged
 target; the twins (and their targets) are one stacked ensemble (``EnsembleMLP``: one batched
 matrix product per layer for both), and checkpoints of the older layout, two separate MLPs,
-load through ``from_separate_critics``. Temperature: learned, target entropy ``-action_dim``. One Adam learning rate for actor,
-critics and temperature (the paper: 3e-4). All losses are the ``*_loss`` methods of ``SACAgent``;
+load through ``from_separate_critics``. Temperature: learned, target entropy ``-action_dim``.
+One Adam learning rate (fused kernel) for actor, critics and temperature (the paper: 3e-4). All
+losses are the ``*_loss`` methods of ``SACAgent``;
 every hyper-parameter is a field of ``SACConfig``.
 
 Warm start (``pretrain_actor``, ``pretrain_critic``):
@@ -145,11 +146,6 @@ class Actor(nn.Module):
         return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
 
 
-def stacked(tensors: list[Tensor], shape: tuple[int, ...]) -> nn.Parameter:
-    """The tensors stacked along a new first dim, reshaped to ``shape``, as a new parameter."""
-    return nn.Parameter(torch.stack([t.detach() for t in tensors]).reshape(shape))
-
-
 class EnsembleMLP(nn.Module):
     """``len(members)`` MLPs of ``mlp``'s shape (with LayerNorm) evaluated together: each linear layer
     is one batched matrix product (``torch.baddbmm``) over the members' stacked weights, (members,
@@ -168,8 +164,8 @@ class EnsembleMLP(nn.Module):
         params = [dict(member.named_parameters()) for member in members]
         for group, names in groups.items():
             setattr(self, group, nn.ParameterList(
-                nn.Parameter(torch.stack([p[name].detach() for p in params]).reshape(n, *ensemble_shape(group, params[0][name])))
-                for name in names))
+                nn.Parameter(torch.stack([p[name].detach() for p in params])
+                             .reshape(n, *ensemble_shape(group, params[0][name]))) for name in names))
 
     def forward(self, x: Tensor) -> Tensor:
         """(B, in) -> (members, B, out)."""
@@ -222,7 +218,8 @@ def from_separate_critics(state: dict) -> dict:
                for j, ((_, shape), pair) in enumerate(zip(shapes, sources)) if pair[0] in opt["state"]}
     moments |= {i - len(names): value for i, value in opt["state"].items() if i >= 2 * len(names)}
     n_params = sum(len(group["params"]) for group in opt["param_groups"]) - len(names)
-    state["critic_opt"] = {"state": moments, "param_groups": [opt["param_groups"][0] | {"params": list(range(n_params))}]}
+    state["critic_opt"] = {"state": moments,
+                           "param_groups": [opt["param_groups"][0] | {"params": list(range(n_params))}]}
     for key in ("actor_opt", "critic_opt", "alpha_opt"):
         state[key] = state[key] | {"param_groups": [group | {"fused": True} for group in state[key]["param_groups"]]}
     return state

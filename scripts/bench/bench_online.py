@@ -8,8 +8,9 @@ working tree's, interleaved in one process so that the machine's load hits both 
   losses on pre-drawn batches, stacked twin critics, fused Adam): what no bookkeeping costs.
 - ``reset``: ms per reset of the default task (a new scene every episode), the baseline with
   ManiSkill's own scene teardown (a forced full ``gc.collect()``), the new with the task's.
-- ``online``: env steps/s of warm-started online training episodes (matcher state, the agent's
-  stochastic action, one ``update`` per step), old and new episodes alternating on the same seeds.
+- ``online``: env steps/s of online training episodes (matcher state, the agent's action and one
+  ``update`` per step; the env driven by the IBVS law so that episodes end as a warm-started agent's
+  do), old and new episodes alternating on the same seeds.
 
     python scripts/bench/bench_online.py [--rev 8187c51] [--parts update reset online]
 
@@ -38,7 +39,7 @@ from mani_skill.envs.sapien_env import BaseEnv  # noqa: E402
 from pipeline.rl import sac as new_sac  # noqa: E402
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer  # noqa: E402
 from pipeline.rl.train import TrainConfig, sac_config_for_env, warmstart_overrides  # noqa: E402
-from pipeline.rollout import run_episodes  # noqa: E402
+from pipeline.rollout import proportional_policy, run_episodes  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -48,7 +49,8 @@ BASELINE = "8187c51"
 
 def module_at(rev: str, path: str, name: str) -> types.ModuleType:
     """The file ``path`` as it was at git revision ``rev``, imported as module ``name``."""
-    source = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=REPO, check=True, capture_output=True, text=True).stdout
+    source = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=REPO, check=True, capture_output=True,
+                            text=True).stdout
     module = importlib.util.module_from_spec(importlib.util.spec_from_loader(name, loader=None))
     exec(compile(source, f"{rev}:{path}", "exec"), module.__dict__)
     sys.modules[name] = module
@@ -88,7 +90,8 @@ class BareLoop:
     def __init__(self, cfg: new_sac.SACConfig, sampler):
         agent = new_sac.SACAgent(cfg)
         self.actor, self.critic, self.target = agent.actor, agent.critic, agent.critic_target
-        self.actor_opt, self.critic_opt, self.log_alpha, self.cfg = agent.actor_opt, agent.critic_opt, agent.log_alpha, cfg
+        self.actor_opt, self.critic_opt = agent.actor_opt, agent.critic_opt
+        self.log_alpha, self.cfg = agent.log_alpha, cfg
         self.pairs = (list(self.target.parameters()), list(self.critic.parameters()))
         g = torch.Generator().manual_seed(1)
         self.batches = [sampler.sample(cfg.batch_size, g) for _ in range(cfg.utd_ratio)]
@@ -180,14 +183,17 @@ def bench_reset(args) -> dict:
 
 
 class Learner:
-    """The training loop's per-step work: the agent's stochastic action, the transition into the online
-    buffer, one ``update``."""
+    """The training loop's per-step work: the agent's stochastic action (computed for its cost; the env
+    is driven by the IBVS law on the matcher state, so episodes end as a warm-started agent's do, and
+    alike for old and new), the transition into the online buffer, one ``update``."""
 
     def __init__(self, agent, sampler, online: ReplayBuffer):
         self.agent, self.sampler, self.online = agent, sampler, online
+        self.servo = proportional_policy(error_key="matcher")
 
     def __call__(self, obs: dict) -> torch.Tensor:
-        return torch.as_tensor(self.agent.act_on(obs), dtype=torch.float32)
+        self.agent.act_on(obs)
+        return self.servo(obs)
 
     def on_step(self, step) -> None:
         self.online.add_batch(step.obs["state"], step.action, torch.tensor([step.reward]), step.next_obs["state"],
