@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from pipeline.rl.buffer import MixedSampler, ReplayBuffer
 from pipeline.rl.sac import EnsembleMLP, SACAgent, SACConfig, mlp
