@@ -2,7 +2,8 @@
 
 Controllers (``make_controller``):
 - ``checkpoint``: a trained SAC agent, deterministic (mean) action on s(t); with ``trim`` its rest
-  point moved to the goal (``pipeline.rl.rest_point.TrimmedPolicy``);
+  point moved to the goal (``pipeline.rl.rest_point.TrimmedPolicy``); or a lerobot policy, where the
+  checkpoint is a ``lerobot-train`` ``pretrained_model`` folder (``pipeline.lerobot_policy``);
 - ``expert``: the privileged mink expert (reads the true goal pose);
 - ``ibvs``: the classic proportional IBVS law on the matcher's error, a = clip(k e, -1, 1) (the
   nominal interaction matrix; on the uncalibrated variants it acts in the flange frame; with a
@@ -25,6 +26,7 @@ from tqdm import tqdm
 from pipeline.broyden import BroydenIBVS
 from pipeline.distributed import ray_episodes
 from pipeline.expert import MinkExpert
+from pipeline.lerobot_policy import LeRobotPolicy, is_lerobot_checkpoint
 from pipeline.rl.rest_point import TrimmedPolicy
 from pipeline.rl.sac import SACAgent
 from pipeline.rollout import Episode, Policy, proportional_policy, run_episodes, summarize
@@ -49,6 +51,10 @@ def agent_policy(agent) -> Policy:
 def make_controller(name: str, env, checkpoint: Path | None = None, ibvs_gain: float = 10.0,
                     seed: int = 0, trim: bool = False) -> Policy:
     if name == "checkpoint":
+        if checkpoint is not None and is_lerobot_checkpoint(checkpoint):
+            if trim:
+                raise ValueError(f"{checkpoint} is a lerobot policy: --trim applies to SAC agents only")
+            return LeRobotPolicy(checkpoint, env)
         if checkpoint is None or not Path(checkpoint).is_file():
             raise FileNotFoundError(f"--checkpoint {checkpoint} is not a file; train one with scripts/train_sac.py")
         agent = SACAgent.load(checkpoint)

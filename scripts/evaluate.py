@@ -7,6 +7,8 @@
     python scripts/evaluate.py --controllers expert ibvs --episodes 50 --out reports/eval
     python scripts/evaluate.py --checkpoint bc=RUN/agent_bc.pt sac=RUN/agent.pt --controllers checkpoint --trim
     python scripts/evaluate.py --variant uncalibrated --controllers expert ibvs broyden --by-psi
+    python scripts/evaluate.py --checkpoint act=outputs/train/act/checkpoints/last/pretrained_model \
+        bc=runs/default_warm_seed0/agent_bc.pt --controllers checkpoint expert ibvs   # a lerobot policy beside ours
 
 ``--variant X`` applies that variant's recipe (matcher, history, relocalisation; ``pipeline/recipes.py``);
 a checkpoint whose run (its ``config.json``) used other settings is refused, naming them.
@@ -53,6 +55,7 @@ from pipeline.evaluation import (CONTROLLERS, EVAL_SEED_OFFSET, by_psi, by_psi_t
                                  make_controller, markdown_table, replay_recorded, save_action_picture,
                                  save_episode_strip, save_failure_pictures)
 from pipeline.distributed import connect, with_ray_default  # noqa: E402
+from pipeline.lerobot_policy import PRETRAINED_FILES, is_lerobot_checkpoint  # noqa: E402
 from pipeline.perception import TemplateMatcher, check_weights, make_matcher  # noqa: E402
 from pipeline.perception.config import MatcherPreset, matcher_config  # noqa: E402
 from pipeline.perception.goal_registration import GoalRegistration  # noqa: E402
@@ -71,8 +74,9 @@ from tasks.ur5e import HOME_CAMERA_HEIGHT  # noqa: E402
 @dataclass
 class EvalArgs:
     checkpoint: tuple[str, ...] = ()
-    """Agents from train_sac.py as [LABEL=]PATH (agent.pt, agent_bc.pt or checkpoint.pt); LABEL
-    defaults to the run directory's name."""
+    """Agents from train_sac.py as [LABEL=]PATH (agent.pt, agent_bc.pt or checkpoint.pt), or lerobot
+    policies as [LABEL=]FOLDER (a lerobot-train pretrained_model folder: config.json + model.safetensors;
+    needs --num-envs 1); LABEL defaults to the run directory's name."""
     controllers: tuple[Literal[CONTROLLERS], ...] | None = None
     """Controllers to evaluate (default: checkpoint if given, expert, ibvs, random)."""
     episodes: int = 100
@@ -161,6 +165,15 @@ def parse_args(argv=None) -> tuple[EvalArgs, dict[str, Path], list[str]]:
     for item in args.checkpoint:
         label, _, path = item.rpartition("=")
         path = Path(path)
+        if is_lerobot_checkpoint(path):
+            if args.trim or args.num_envs != 1 or args.ray is not None:
+                sys.exit(f"evaluate: --checkpoint {path} is a lerobot policy, which acts on one local env and "
+                         "has no rest point to trim: drop --trim, --ray and --num-envs")
+            checkpoints[label or path.parent.name] = path
+            continue
+        if path.is_dir():
+            sys.exit(f"evaluate: --checkpoint {path} is a folder without {' and '.join(PRETRAINED_FILES)}: pass a "
+                     "lerobot-train pretrained_model folder or a train_sac.py agent file")
         if not path.is_file():
             sys.exit(f"evaluate: --checkpoint {path} is not a file (train one with scripts/train_sac.py)")
         if (mismatch := checkpoint_mismatch(path, args)) is not None:

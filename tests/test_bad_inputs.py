@@ -20,7 +20,7 @@ import repair_dataset  # noqa: E402
 import sweep  # noqa: E402
 import train_sac  # noqa: E402
 
-from pipeline.data import ENVIRONMENT_STATE_NAMES, DemoWriter, default_state_names  # noqa: E402
+from pipeline.data import TRUTH_NAMES, DemoWriter, default_state_names  # noqa: E402
 from pipeline.data.collect import CollectConfig  # noqa: E402
 from pipeline.recipes import RECIPES  # noqa: E402
 
@@ -34,8 +34,9 @@ def write_demos(root: Path, settings: dict) -> None:
     with DemoWriter(root, state_names=default_state_names(2, RECIPES["default"].history), settings=settings) as writer:
         for _ in range(2):
             for t in range(FRAMES):
-                writer.add_frame(image=rng.integers(0, 255, (256, 256, 3), dtype=np.uint8),
-                                 state=rng.normal(size=state_size), environment_state=np.zeros(len(ENVIRONMENT_STATE_NAMES)),
+                image = rng.integers(0, 255, (256, 256, 3), dtype=np.uint8)
+                writer.add_frame(image=image, goal_image=image,
+                                 state=rng.normal(size=state_size), truth=np.zeros(len(TRUTH_NAMES)),
                                  action=rng.uniform(-1, 1, 2), reward=0.0, done=t == FRAMES - 1,
                                  truncated=t == FRAMES - 1, success=False)
             writer.end_episode()

@@ -39,7 +39,7 @@ def test_summary_and_dataset_agree(dataset):
     assert summary["episodes"] == ds.meta.total_episodes == 2
     assert summary["frames"] == ds.meta.total_frames == len(ds)
     assert summary["success_rate"] == 1.0 and summary["median_final_px_error"] < 1.0
-    for key in ("observation.images.wrist", "observation.state", "observation.environment_state", "action",
+    for key in ("observation.images.wrist", "observation.images.goal", "observation.state", "truth.state", "action",
                 "next.reward", "next.done", "next.success"):
         assert key in ds.meta.features
     item = ds[0]

@@ -18,9 +18,9 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 import tasks
-from pipeline.data import (DEFAULT_TASK, IMAGE_KEY, DatasetDamagedError, DatasetLockedError, DemoWriter,
-                           SchemaMismatchError, SettingsMismatchError, check_dataset, environment_state_from_obs,
-                           servo_features, wrist_image_from_obs)
+from pipeline.data import (DEFAULT_TASK, GOAL_IMAGE_KEY, IMAGE_KEY, DatasetDamagedError, DatasetLockedError,
+                           DemoWriter, SchemaMismatchError, SettingsMismatchError, check_dataset, goal_image_from_obs,
+                           servo_features, truth_from_obs, wrist_image_from_obs)
 
 STEPS = 15
 
@@ -39,8 +39,8 @@ def episodes():
         for t in range(STEPS):
             error = obs["extra"]["true_error"][0].numpy()
             action = np.clip(3 * error, -1, 1).astype(np.float32)
-            frame = dict(image=wrist_image_from_obs(obs), state=np.r_[error, 0.0, previous],
-                         environment_state=environment_state_from_obs(obs), action=action)
+            frame = dict(image=wrist_image_from_obs(obs), goal_image=goal_image_from_obs(obs),
+                         state=np.r_[error, 0.0, previous], truth=truth_from_obs(obs), action=action)
             obs, reward, terminated, truncated, info = env.step(action[None])
             truncated = bool(truncated[0]) or t == STEPS - 1  # the recording is cut after STEPS steps
             frames.append(dict(frame, reward=float(reward[0]), done=bool(terminated[0]) or truncated,
@@ -104,7 +104,7 @@ def test_dataset_loads_with_declared_features_and_frames(written, episodes):
     image = (item[IMAGE_KEY].permute(1, 2, 0).numpy() * 255).astype(np.float32)
     assert np.abs(image - frame["image"]).mean() < 8.0  # lossy video, same picture
     np.testing.assert_allclose(item["observation.state"].numpy(), frame["state"], atol=1e-6)
-    np.testing.assert_allclose(item["observation.environment_state"].numpy(), frame["environment_state"], atol=1e-6)
+    np.testing.assert_allclose(item["truth.state"].numpy(), frame["truth"], atol=1e-6)
     np.testing.assert_allclose(item["action"].numpy(), frame["action"], atol=1e-6)
     assert float(item["next.reward"]) == frame["reward"]
     assert item["task"] == DEFAULT_TASK
@@ -128,7 +128,7 @@ def test_resume_with_another_schema_fails_and_changes_nothing(written):
     message = str(error.value)
     assert "action: shape existing (2,), requested (3,)" in message
     assert "observation.state" in message
-    assert "observation.environment_state" not in message
+    assert "truth.state" not in message
     with pytest.raises(SchemaMismatchError, match="fps"):
         DemoWriter(written, fps=20, resume=True)
     assert tree_digest(written) == before
@@ -332,7 +332,7 @@ def test_repair_filters_a_legacy_file_that_mixes_kept_and_lost_episodes(episodes
     for frames in (*episodes, episodes[0]):
         for frame in frames:
             dataset.add_frame({IMAGE_KEY: frame["image"], "observation.state": frame["state"].astype(np.float32),
-                               "observation.environment_state": frame["environment_state"],
+                               GOAL_IMAGE_KEY: frame["goal_image"], "truth.state": frame["truth"],
                                "action": frame["action"], "next.reward": np.array([frame["reward"]], np.float32),
                                "next.done": np.array([frame["done"]]), "next.truncated": np.array([frame["truncated"]]),
                                "next.success": np.array([frame["success"]]), "task": DEFAULT_TASK})

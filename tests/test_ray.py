@@ -24,7 +24,7 @@ from pipeline.distributed import connect, with_ray_default  # noqa: E402
 from pipeline.evaluation import controller_factory, evaluate, evaluate_on_ray  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
 
-COLUMNS = ("observation.state", "observation.environment_state", "action", "next.reward", "episode_index",
+COLUMNS = ("observation.state", "truth.state", "action", "next.reward", "episode_index",
            "frame_index")
 
 

@@ -2,7 +2,7 @@
 
 An episode runs the servo env (task + matcher state, ``pipeline.servo_env``), asks the mink
 expert for the clean action, executes it with optional DART noise, and keeps per frame the wrist
-image, s(t), the privileged truth, the clean action and what the step returned. With
+image, the goal image, s(t), the privileged truth, the clean action and what the step returned. With
 ``num_envs > 1`` the env runs that many worker processes (one simulator and matcher each);
 episodes are yielded in seed order and each depends only on its seed, so a dataset depends only
 on the seeds, not on the number of envs. The caller alone writes the dataset.
@@ -15,7 +15,7 @@ from typing import Iterator, Literal
 import numpy as np
 import torch
 
-from pipeline.data.schema import environment_state_from_obs, wrist_image_from_obs
+from pipeline.data.schema import goal_image_from_obs, truth_from_obs, wrist_image_from_obs
 from pipeline.distributed import connect, ray_episodes
 from pipeline.expert import MinkExpert, inject_noise
 from pipeline.perception.config import MatcherPreset, matcher_config
@@ -131,8 +131,8 @@ def _keep_frame(policy: DartExpert):
     def on_step(step: Step) -> None:
         i = step.env_index
         step.episode.frames.append(dict(
-            image=wrist_image_from_obs(step.obs, i), state=step.obs["state"][i].cpu().numpy(),
-            environment_state=environment_state_from_obs(step.obs, i), action=policy.clean[i],
+            image=wrist_image_from_obs(step.obs, i), goal_image=goal_image_from_obs(step.obs, i),
+            state=step.obs["state"][i].cpu().numpy(), truth=truth_from_obs(step.obs, i), action=policy.clean[i],
             reward=step.reward, done=step.done, truncated=step.truncated and not step.terminated,
             success=bool(step.info["success"][i])))
     return on_step

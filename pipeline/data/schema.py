@@ -1,9 +1,14 @@
-"""The LeRobot v3 schema of the visual-servo demonstrations (see datasets/README.md).
+"""The LeRobot v3 schema of the visual-servo demonstrations, version 2 (see datasets/README.md).
 
-One frame = one control step t: the observation *before* the action (wrist image, policy state
-s(t), privileged truth), the action a(t) taken in it, and what the step returned
+One frame = one control step t: the observation *before* the action (wrist image, goal image,
+policy state s(t)), the privileged truth, the action a(t) taken in it, and what the step returned
 (``next.reward``, ``next.done``, ``next.truncated``, ``next.success``). The terminal observation
 after the last action is not stored (LeRobot's ``next.*`` convention).
+
+What a lerobot policy is fed: lerobot makes every ``observation.*`` column an input feature (and
+``observation.environment_state`` an environment-state input) unless the policy names its inputs,
+so the truth lives outside ``observation.*`` (``TRUTH_KEY``, schema 2); version 1 kept it in
+``observation.environment_state`` and had no goal image (``schema_version``).
 
 Frames and units: the world frame is the robot base frame (z up, metres); errors are in the
 image, normalised by the half image size (128 px), x to the right and y down; actions are the
@@ -21,9 +26,17 @@ FPS = 10
 ROBOT_TYPE = "ur5e_wrist_cam"
 DEFAULT_TASK = "Move the wrist camera until the template's object is centred in the image."
 IMAGE_KEY = "observation.images.wrist"
+GOAL_IMAGE_KEY = "observation.images.goal"
+"""The wrist image at the goal pose, the same in every frame of an episode; the template is its
+``tasks.visual_servo.TEMPLATE_BOX`` crop."""
+TRUTH_KEY = "truth.state"
+"""Privileged truth (``TRUTH_NAMES``): outside ``observation.*``, so no lerobot policy takes it as input."""
+SCHEMA_VERSION = 2
+LEGACY_TRUTH_KEY = "observation.environment_state"
+"""Where schema 1 kept the truth (an input of every lerobot policy trained on it)."""
 
 ACTION_NAMES = ("v_x", "v_y", "v_z")
-ENVIRONMENT_STATE_NAMES = (
+TRUTH_NAMES = (
     "true_error_x", "true_error_y",
     "target_x", "target_y", "target_z",
     "camera_x", "camera_y", "camera_z",
@@ -51,12 +64,12 @@ def servo_features(num_axes: int = 2, state_names: list[str] | None = None,
     """The ``features`` dict for ``LeRobotDataset.create`` (dtype, shape, names per column)."""
     state_names = list(state_names or default_state_names(num_axes))
     flag = {"dtype": "bool", "shape": (1,), "names": None}
+    image = {"dtype": "video", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
     return {
-        IMAGE_KEY: {"dtype": "video", "shape": (image_size, image_size, 3),
-                    "names": ["height", "width", "channels"]},
+        IMAGE_KEY: dict(image),
+        GOAL_IMAGE_KEY: dict(image),
         "observation.state": {"dtype": "float32", "shape": (len(state_names),), "names": state_names},
-        "observation.environment_state": {"dtype": "float32", "shape": (len(ENVIRONMENT_STATE_NAMES),),
-                                          "names": list(ENVIRONMENT_STATE_NAMES)},
+        TRUTH_KEY: {"dtype": "float32", "shape": (len(TRUTH_NAMES),), "names": list(TRUTH_NAMES)},
         "action": {"dtype": "float32", "shape": (num_axes,), "names": action_names(num_axes)},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
         "next.done": dict(flag),
@@ -71,9 +84,9 @@ def _row(x, i: int) -> np.ndarray:
     return np.asarray(x)[i]
 
 
-def environment_state_from_obs(obs: dict, env_index: int = 0) -> np.ndarray:
+def truth_from_obs(obs: dict, env_index: int = 0) -> np.ndarray:
     """(11,) float32 privileged truth of one env from a UR5eVisualServo-v1 observation, ordered as
-    ``ENVIRONMENT_STATE_NAMES``: true error (normalised), target centre, camera_optical position and
+    ``TRUTH_NAMES``: true error (normalised), target centre, camera_optical position and
     goal camera position (world frame, m)."""
     extra = obs["extra"]
     return np.concatenate([
@@ -87,3 +100,24 @@ def environment_state_from_obs(obs: dict, env_index: int = 0) -> np.ndarray:
 def wrist_image_from_obs(obs: dict, env_index: int = 0) -> np.ndarray:
     """(H, W, 3) uint8 wrist-camera image of one env."""
     return _row(wrist_rgb(obs), env_index).astype(np.uint8)
+
+
+def goal_image_from_obs(obs: dict, env_index: int = 0) -> np.ndarray:
+    """(H, W, 3) uint8 goal image of one env (the wrist image at the goal pose, fixed at reset)."""
+    return _row(obs["extra"]["goal_image"], env_index).astype(np.uint8)
+
+
+def schema_version(features: dict) -> int:
+    """The schema version of a dataset's ``features`` (``info.json``): 1 with the truth under
+    ``observation.environment_state``, else 2."""
+    return 1 if LEGACY_TRUTH_KEY in features else SCHEMA_VERSION
+
+
+def legacy_schema_problem(root, features: dict, variant: str = "default") -> str | None:
+    """Why the dataset at ``root`` (its ``features``) cannot be used, with the command that records it
+    again, or None for the current schema."""
+    if schema_version(features) == SCHEMA_VERSION:
+        return None
+    return (f"{root} has dataset schema 1 (the truth in {LEGACY_TRUTH_KEY}, which lerobot feeds to its "
+            f"policies, and no {GOAL_IMAGE_KEY}); record it again: python scripts/collect_demos.py "
+            f"--variant {variant} --root {root} --overwrite")

@@ -6,7 +6,7 @@
                     settings=config.data_settings()) as writer:
         for episode in ...:
             for step in ...:
-                writer.add_frame(image=..., state=..., environment_state=..., action=...,
+                writer.add_frame(image=..., goal_image=..., state=..., truth=..., action=...,
                                  reward=r, done=d, truncated=tr, success=s)
             writer.end_episode(seed=seed)   # encodes the video, writes the files, commits
     # leaving the block always discards an unfinished episode
@@ -65,7 +65,8 @@ import numpy as np
 from lerobot.datasets.io_utils import load_stats
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from pipeline.data.schema import DEFAULT_TASK, FPS, IMAGE_KEY, ROBOT_TYPE, servo_features
+from pipeline.data.schema import (DEFAULT_TASK, FPS, GOAL_IMAGE_KEY, IMAGE_KEY, ROBOT_TYPE, TRUTH_KEY,
+                                  legacy_schema_problem, servo_features)
 from pipeline.data.lock import DatasetLock
 from pipeline.data.staging import check_exchange_supported, clone_tree, exchange, fsync_tree, sync_tree
 from pipeline.data.validate import INFO_PATH, RUNS_LOG, DatasetDamagedError, check_dataset, repair_dataset
@@ -226,7 +227,10 @@ class DemoWriter:
         check = check_dataset(self.root)
         if check.fatal:
             raise DatasetDamagedError(f"cannot resume {check.describe()}")
-        differences = schema_differences(json.loads((self.root / INFO_PATH).read_text()), self.features, self.fps)
+        info = json.loads((self.root / INFO_PATH).read_text())
+        if legacy := legacy_schema_problem(self.root, info.get("features", {}), self.settings.get("variant", "default")):
+            raise SchemaMismatchError(f"cannot resume: {legacy}. Nothing was changed.")
+        differences = schema_differences(info, self.features, self.fps)
         if differences:
             raise SchemaMismatchError(
                 f"cannot resume {self.root}: its schema differs from the requested one:\n  "
@@ -295,14 +299,15 @@ class DemoWriter:
         buffer = self.dataset.writer.episode_buffer
         return 0 if buffer is None else buffer.get("size", 0)  # a failed save leaves a buffer without "size"
 
-    def add_frame(self, *, image: np.ndarray, state, environment_state, action, reward: float,
+    def add_frame(self, *, image: np.ndarray, goal_image: np.ndarray, state, truth, action, reward: float,
                   done: bool, truncated: bool, success: bool) -> None:
         """Buffer one control step of the current episode.
 
         Args:
             image: (H, W, 3) uint8 wrist image observed before the action.
+            goal_image: (H, W, 3) uint8 goal image of the episode (``schema.goal_image_from_obs``).
             state: policy state s(t), shape ``(len(state_names),)``.
-            environment_state: (11,) privileged truth (``schema.environment_state_from_obs``).
+            truth: (11,) privileged truth (``schema.truth_from_obs``).
             action: (num_axes,) action a(t) to record (the clean expert action when recording
                 with DART noise).
             reward, done, truncated, success: what ``env.step(action)`` returned; ``done`` is
@@ -311,8 +316,9 @@ class DemoWriter:
         self._check_open()
         self.dataset.add_frame({
             IMAGE_KEY: np.asarray(image, dtype=np.uint8),
+            GOAL_IMAGE_KEY: np.asarray(goal_image, dtype=np.uint8),
             "observation.state": self._vector("observation.state", state),
-            "observation.environment_state": self._vector("observation.environment_state", environment_state),
+            TRUTH_KEY: self._vector(TRUTH_KEY, truth),
             "action": self._vector("action", action),
             "next.reward": np.array([reward], dtype=np.float32),
             "next.done": np.array([bool(done)]),

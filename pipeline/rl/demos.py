@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from pipeline.data.schema import legacy_schema_problem
 from pipeline.data.validate import RUNS_LOG, require_intact
 from pipeline.servo_state import step_state_size
 from pipeline.rl.buffer import ReplayBuffer
@@ -103,11 +104,15 @@ def demo_buffer(root: str | Path, repo_id: str | None = None, capacity: int | No
     ``history``: keep only the last history + 1 per-step states of a state recorded with a longer
     history (the same episodes as a recording with that history; None: the state as recorded).
     ``check``: first check the dataset as ``--resume`` does (``validate.require_intact``:
-    ``DatasetNotIntactError`` naming the repair command); False where the caller just did."""
+    ``DatasetNotIntactError`` naming the repair command); False where the caller just did. A dataset
+    of schema 1 is refused (``DemoSettingsError``) with the command that records it again."""
     root = Path(root)
     if check:
         require_intact(root)
     dataset = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
+    variant = (recorded_settings(root) or {}).get("variant", "default")
+    if legacy := legacy_schema_problem(root, dataset.meta.features, variant):
+        raise DemoSettingsError(legacy)
     table = dataset.hf_dataset
     columns = [c for c in (*COLUMNS, "next.truncated") if c in table.column_names]
     frames = table.select_columns(columns).with_format("numpy")[:]
