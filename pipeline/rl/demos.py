@@ -25,7 +25,7 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from pipeline.data.schema import legacy_schema_problem
-from pipeline.data.validate import RUNS_LOG, require_intact
+from pipeline.data.validate import INFO_PATH, RUNS_LOG, require_intact
 from pipeline.servo_state import step_state_size
 from pipeline.rl.buffer import ReplayBuffer
 
@@ -69,12 +69,23 @@ def recorded_settings(root: str | Path) -> dict | None:
     return next((run["settings"] for run in reversed(runs) if "settings" in run), None)
 
 
+def check_schema(root: str | Path) -> None:
+    """Refuse a dataset of schema 1 (``schema.legacy_schema_problem``: ``DemoSettingsError`` with the
+    command that records it again); its ``meta/info.json`` alone is read."""
+    features = json.loads((Path(root) / INFO_PATH).read_text()).get("features", {})
+    if legacy := legacy_schema_problem(root, features, (recorded_settings(root) or {}).get("variant", "default")):
+        raise DemoSettingsError(legacy)
+
+
 def check_demo_settings(root: str | Path, **expected) -> None:
     """Refuse demos recorded with other data settings than ``expected`` (e.g. ``variant``, ``history``,
     ``matcher``: a ``MatcherConfig.to_record()``), as the dataset's run log (``collect_runs.json``)
     states them, naming every differing field; refuse a dataset recorded before matchers were
     recorded as configurations, with the command that records it again. A longer recorded
-    ``history`` is fine: ``demo_buffer(history=k)`` keeps the last k + 1 steps of it."""
+    ``history`` is fine: ``demo_buffer(history=k)`` keeps the last k + 1 steps of it. A dataset of
+    schema 1 is refused (``check_schema``)."""
+    if (Path(root) / INFO_PATH).is_file():
+        check_schema(root)
     recorded = recorded_settings(root)
     if recorded is None:
         return
@@ -109,10 +120,8 @@ def demo_buffer(root: str | Path, repo_id: str | None = None, capacity: int | No
     root = Path(root)
     if check:
         require_intact(root)
+    check_schema(root)
     dataset = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
-    variant = (recorded_settings(root) or {}).get("variant", "default")
-    if legacy := legacy_schema_problem(root, dataset.meta.features, variant):
-        raise DemoSettingsError(legacy)
     table = dataset.hf_dataset
     columns = [c for c in (*COLUMNS, "next.truncated") if c in table.column_names]
     frames = table.select_columns(columns).with_format("numpy")[:]

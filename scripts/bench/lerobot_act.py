@@ -81,7 +81,7 @@ def resized_copy(source: Path, target: Path, size: int) -> Path:
     copy = LeRobotDataset.create(f"local/{target.name}", fps=dataset.fps, root=target, robot_type=ROBOT_TYPE,
                                  features=servo_features(features["action"]["shape"][0], state_names, size),
                                  use_videos=True)
-    columns = [k for k in copy.features if k in features and features[k]["dtype"] not in ("video", "image")]
+    columns = [k for k in servo_features() if k in features and features[k]["dtype"] not in ("video", "image")]
     for index in tqdm(range(len(dataset)), desc=f"resizing to {size} px", unit="frame"):
         item = dataset[index]
         frame = {key: resize_image((item[key].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8), size)
