@@ -55,7 +55,11 @@ class ActArgs:
     image_size: int = 64
     """Side of the images ACT is trained and run on (px)."""
     steps: int = 2000
-    """lerobot-train steps per arm."""
+    """lerobot-train steps per arm (at most)."""
+    train_minutes: float | None = None
+    """Stop an arm's training after this many minutes and use its last checkpoint (None: all --steps)."""
+    save_freq: int = 50
+    """Checkpoint every this many steps (what a stopped training keeps)."""
     batch_size: int = 16
     arms: tuple[str, ...] = ARMS
     """Arms to train and evaluate: state (images + matcher state), images (images only)."""
@@ -96,8 +100,15 @@ def resized_copy(source: Path, target: Path, size: int) -> Path:
     return target
 
 
-def train(arm: str, data: Path, args: ActArgs) -> tuple[Path, float]:
-    """lerobot-train one arm; (its pretrained_model folder, wall-clock s)."""
+def reuse_copy(copy: Path, source: Path) -> bool:
+    """Whether ``copy`` is a complete resized copy of ``source`` (as many frames), made by an earlier run."""
+    return (copy / RUNS_LOG).is_file() and (json.loads((copy / "meta" / "info.json").read_text())["total_frames"]
+                                            == json.loads((source / "meta" / "info.json").read_text())["total_frames"])
+
+
+def train(arm: str, data: Path, args: ActArgs) -> tuple[Path, int, float]:
+    """lerobot-train one arm, stopped after ``--train-minutes``; (its last pretrained_model folder, the
+    steps it holds, wall-clock s)."""
     run = args.out / f"train_{arm}"
     shutil.rmtree(run, ignore_errors=True)
     inputs = []
@@ -107,12 +118,21 @@ def train(arm: str, data: Path, args: ActArgs) -> tuple[Path, float]:
     command = [str(BIN / "lerobot-train"), f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}",
                "--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false",
                "--policy.pretrained_backbone_weights=null", *args.act, *inputs, f"--steps={args.steps}",
-               f"--batch_size={args.batch_size}", "--num_workers=0", f"--save_freq={args.steps}", "--log_freq=100",
+               f"--batch_size={args.batch_size}", "--num_workers=0", f"--save_freq={args.save_freq}", "--log_freq=10",
                "--wandb.enable=false", f"--output_dir={run}", "--seed=0"]
     start = time.perf_counter()
     with open(args.out / f"train_{arm}.log", "w") as log:
-        subprocess.run(command, check=True, stdout=log, stderr=subprocess.STDOUT)
-    return run / "checkpoints" / "last" / "pretrained_model", time.perf_counter() - start
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            process.wait(timeout=None if args.train_minutes is None else 60 * args.train_minutes)
+        except subprocess.TimeoutExpired:
+            process.terminate()
+            process.wait()
+    last = run / "checkpoints" / "last"
+    if not (last / "pretrained_model").is_dir():
+        sys.exit(f"lerobot_act: {arm}: lerobot-train saved no checkpoint (see {args.out / f'train_{arm}.log'})")
+    steps = json.loads((last / "training_state" / "training_step.json").read_text())["step"]
+    return last / "pretrained_model", steps, time.perf_counter() - start
 
 
 def evaluate_py(arm: str, policy: Path, args: ActArgs) -> dict:
@@ -136,13 +156,15 @@ def main(argv=None) -> dict:
         sys.exit(f"lerobot_act: unknown arms {unknown}; choose from {ARMS}")
     args.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    data = resized_copy(args.demos, args.out / f"{args.demos.name}_{args.image_size}px", args.image_size)
-    result = dict(demos=str(args.demos), image_size=args.image_size, steps=args.steps, batch_size=args.batch_size,
+    data = args.out / f"{args.demos.name}_{args.image_size}px"
+    if not reuse_copy(data, args.demos):
+        resized_copy(args.demos, data, args.image_size)
+    result = dict(demos=str(args.demos), image_size=args.image_size, max_steps=args.steps, batch_size=args.batch_size,
                   act=list(args.act), copy_s=round(time.perf_counter() - start, 1), arms={})
     for arm in args.arms:
-        policy, train_s = train(arm, data, args)
+        policy, steps, train_s = train(arm, data, args)
         ours = evaluate_py(arm, policy, args)
-        row = dict(policy=str(policy), train_s=round(train_s, 1), episodes=ours["episodes"],
+        row = dict(policy=str(policy), steps=steps, train_s=round(train_s, 1), episodes=ours["episodes"],
                    success_rate=ours["success_rate"], median_final_px_error=ours["median_final_px_error"],
                    median_steps_to_threshold=ours["median_steps_to_threshold"])
         if arm in args.lerobot_eval_arms:
