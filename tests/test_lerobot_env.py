@@ -142,3 +142,12 @@ def test_evaluate_refuses_a_folder_that_is_no_lerobot_policy(tmp_path):
         evaluate.main(["--checkpoint", f"act={tmp_path}", "--controllers", "checkpoint", "--out", str(tmp_path / "e")])
     assert "is a folder without config.json and model.safetensors" in str(refused.value.code)
     shutil.rmtree(tmp_path / "e", ignore_errors=True)
+
+
+def test_evaluate_refuses_a_lerobot_policy_on_several_envs_or_trimmed(tmp_path):
+    for name in ("config.json", "model.safetensors"):
+        (tmp_path / name).write_text("{}")  # told apart by its files; refused before anything is loaded
+    for flags in (["--trim"], ["--num-envs", "2"]):
+        with pytest.raises(SystemExit) as refused:
+            evaluate.main(["--checkpoint", f"act={tmp_path}", *flags, "--out", str(tmp_path / "e")])
+        assert "acts on one local env and has no rest point to trim" in str(refused.value.code)

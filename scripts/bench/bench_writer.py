@@ -6,7 +6,8 @@ simulator.
 Compare two source trees by running it with each on ``PYTHONPATH`` at the same time (the commit's
 cost is a ratio, not an absolute); a tree of dataset schema 1 (no goal image) is written with its own
 columns. Last printed line: one JSON object (seconds per ``end_episode``, per episode's 20 ``add_frame``
-calls, and the dataset's bytes).
+calls, the CPU seconds of both (all threads: less moved by other jobs than wall-clock) and the
+dataset's bytes).
 """
 
 import inspect
@@ -47,12 +48,12 @@ def main(argv=None) -> dict:
             return dict(image=image, goal_image=goal_image, truth=np.zeros(11))
         return dict(image=image, environment_state=np.zeros(11))
 
-    times, adding = [], []
+    times, adding, cpu = [], [], []
     with DemoWriter(args.root) as writer:
         for episode in range(args.episodes):
             rng = np.random.default_rng(episode)
             image = rng.integers(0, 255, (256, 256, 3), dtype=np.uint8)
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.process_time()
             for t in range(20):
                 writer.add_frame(**frame_kwargs(image=np.roll(image, t, axis=1), goal_image=image),
                                  state=rng.normal(size=5), action=rng.normal(size=2), reward=-1.0,
@@ -61,10 +62,12 @@ def main(argv=None) -> dict:
             start = time.perf_counter()
             writer.end_episode(**({"seed": episode} if takes_seed else {}))
             times.append(time.perf_counter() - start)
+            cpu.append(time.process_time() - cpu_start)
     result = dict(tree=os.path.dirname(os.path.dirname(os.path.abspath(__import__("pipeline").__file__))),
                   episodes=args.episodes, end_episode_s_median=round(float(np.median(times)), 3),
                   end_episode_s_mean=round(float(np.mean(times)), 3),
                   add_frames_s_median=round(float(np.median(adding)), 3), schema=2 if schema_2 else 1,
+                  episode_cpu_s_median=round(float(np.median(cpu)), 3),
                   dataset_bytes=sum(f.stat().st_size for f in args.root.rglob("*") if f.is_file()))
     print(json.dumps(result))
     return result
