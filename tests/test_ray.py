@@ -35,7 +35,7 @@ from pipeline.evaluation import controller_factory, evaluate, evaluate_on_ray  #
 from pipeline.rl.sac import SACAgent  # noqa: E402
 from pipeline.servo_env import make_servo_env  # noqa: E402
 
-COLUMNS = ("observation.state", "observation.environment_state", "action", "next.reward", "episode_index",
+COLUMNS = ("observation.state", "truth.state", "action", "next.reward", "episode_index",
            "frame_index")
 
 

@@ -40,7 +40,7 @@ from tqdm import tqdm  # noqa: E402
 
 import collect_demos  # noqa: E402
 from pipeline.data.collect import CollectConfig, demonstration_episodes  # noqa: E402
-from pipeline.data.schema import ENVIRONMENT_STATE_NAMES  # noqa: E402
+from pipeline.data.schema import TRUTH_NAMES  # noqa: E402
 from pipeline.demonstrators import DEMONSTRATORS  # noqa: E402
 from pipeline.evaluation import EVAL_SEED_OFFSET, evaluate, make_controller  # noqa: E402
 from pipeline.recipes import RECIPES  # noqa: E402
@@ -53,8 +53,8 @@ from tasks.visual_servo import CONTROL_FREQ, UR5eVisualServoEnv  # noqa: E402
 DEFAULT_CELLS = (*(f"{v}:expert:{n}" for v in ("realistic", "hard") for n in (1, 3, 10, 30)), "default:expert:1",
                  "realistic:ibvs:10", "realistic:operator:10", "default:ibvs:10", "default:operator:10")
 DEMO_SEED_STRIDE = 1000
-TRUE_ERROR = [ENVIRONMENT_STATE_NAMES.index(f"true_error_{a}") for a in "xy"]
-CAMERA_Z, TARGET_Z = ENVIRONMENT_STATE_NAMES.index("camera_z"), ENVIRONMENT_STATE_NAMES.index("target_z")
+TRUE_ERROR = [TRUTH_NAMES.index(f"true_error_{a}") for a in "xy"]
+CAMERA_Z, TARGET_Z = TRUTH_NAMES.index("camera_z"), TRUTH_NAMES.index("target_z")
 STEP_METRES = UR5eWristCam.MAX_SPEED / CONTROL_FREQ
 """The farthest the camera moves along one axis in one control step at the speed limit (m)."""
 
@@ -119,7 +119,7 @@ def demonstrator_eval(variant: str, demonstrator: str, episodes: int) -> dict:
                         unit="episode", leave=False):
         rows.append(dict(success=episode.success, final_px_error=episode.final_px_error,
                          steps_to_threshold=episode.steps_to_threshold,
-                         bound_steps=bound_steps(episode.frames[0]["environment_state"])))
+                         bound_steps=bound_steps(episode.frames[0]["truth"])))
         episode.frames.clear()
     return summary(rows) | dict(median_bound_steps=float(np.median([r["bound_steps"] for r in rows])))
 
