@@ -24,7 +24,7 @@ lock: setup
 
 # -rs: every skipped test is listed with its reason. The Ray tests need the optional extra: make test-ray.
 test: setup
-	$(PY) -m pytest -m "not slow and not gpu" -q -rs --ignore=tests/test_ray.py
+	$(PY) -m pytest -m "not slow and not gpu" -q -rs --ignore=tests/test_ray.py --ignore=tests/test_lerobot_policy.py
 
 test-all: setup
 	$(PY) -m pytest -q -rs
@@ -39,7 +39,7 @@ test-ray: setup
 # that train a lerobot policy on recorded demos and evaluate it through both entry points.
 test-train: setup
 	$(PY) -m pip install -q --require-hashes --no-deps -r requirements/lock-train.txt
-	$(PY) -m pytest -q tests/test_lerobot_policy.py
+	$(PY) -m pytest -q -rs tests/test_lerobot_policy.py
 
 demo: setup
 	$(PY) scripts/demo.py --out reports/demo
