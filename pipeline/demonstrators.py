@@ -19,7 +19,7 @@ on top of that command when it is executed, whoever the demonstrator is.
 
 from collections import deque
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -27,7 +27,7 @@ from pipeline.expert import MinkExpert
 from pipeline.rollout import proportional_policy
 
 Demonstrator = Literal["expert", "ibvs", "operator"]
-DEMONSTRATORS: tuple[str, ...] = ("expert", "ibvs", "operator")
+DEMONSTRATORS: tuple[str, ...] = get_args(Demonstrator)
 
 IBVS_GAIN = 10.0
 """The IBVS demonstrator's gain (normalised action per normalised image error; removes ~30 % of the
